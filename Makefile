@@ -1,0 +1,48 @@
+# vfmpc: every target does its own set-up, so a fresh clone needs only `make demo` / `make test`.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.deps-installed
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+# cargo test/bench link libpython (pyo3 without extension-module); make it findable at run time.
+PY_LIBDIR := $(shell python3 -c "import sysconfig; print(sysconfig.get_config_var('LIBDIR') or '')")
+export LD_LIBRARY_PATH := $(PY_LIBDIR):$(LD_LIBRARY_PATH)
+export PYO3_PYTHON := $(abspath $(PY))
+
+.PHONY: setup build test test-rust test-py demo bench clean
+
+$(PY):
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+
+$(STAMP): $(PY) pyproject.toml
+	$(PY) -m pip install "maturin>=1.9.4,<2"
+	# Runtime and dev dependencies come from pyproject.toml (one list, no copies here).
+	$(PY) -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb'))['project']; print('\n'.join(d['dependencies'] + d['optional-dependencies']['dev']))" > $(VENV)/requirements.txt
+	$(PY) -m pip install -r $(VENV)/requirements.txt
+	touch $(STAMP)
+
+build: $(STAMP)
+	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release
+
+setup: build
+
+test-rust: $(STAMP)
+	cargo test --release
+
+test-py: build
+	$(PY) -m pytest
+
+test: build test-rust test-py
+
+demo: build
+	$(VENV)/bin/vfmpc demo
+
+bench: build
+	cargo bench
+	$(PY) benches/compare_torch.py
+
+clean:
+	cargo clean
+	rm -rf $(VENV) results
