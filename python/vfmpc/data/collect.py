@@ -1,0 +1,340 @@
+"""``vfmpc collect``: random-push episodes from ``PushEnv`` into HDF5 shards.
+
+Episode ``i`` is generated from ``numpy.random.SeedSequence([seed, i, attempt])`` only, so the
+data do not depend on the number of workers or on interruptions; a rare episode in which an
+object leaves the table is redrawn with the next ``attempt``. Shards are written to a
+temporary name and renamed when complete; rerunning the same command skips finished shards.
+A ``collection.json`` in the output folder records the settings, and a rerun with different
+settings is refused (use a new ``--out``). Only one ``vfmpc collect`` may write to a folder
+at a time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vfmpc.data import shards as shard_io
+
+MAX_ATTEMPTS = 20
+MANIFEST = "collection.json"
+PUSHER_NEAR_OBJECT_PROB = 0.7
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    episodes: int
+    steps: int
+    seed: int
+    family: str = "train"
+    image_size: int = 64
+    num_objects: tuple[int, int] = (1, 3)
+    episodes_per_shard: int = 50
+    num_robots: int = 10
+    lift: bool = False
+
+    def validate(self) -> None:
+        from vfmpc.sim.objects import FAMILIES
+        from vfmpc.sim.scene import MAX_OBJECTS_PER_SCENE
+
+        checks = [("episodes", self.episodes >= 1), ("steps", self.steps >= 1),
+                  ("seed", self.seed >= 0), ("image_size", 8 <= self.image_size <= 1024),
+                  ("episodes_per_shard", self.episodes_per_shard >= 1),
+                  ("num_robots", self.num_robots >= 1),
+                  ("num_objects", 1 <= self.num_objects[0] <= self.num_objects[1]
+                   <= MAX_OBJECTS_PER_SCENE)]
+        for name, ok in checks:
+            if not ok:
+                raise ValueError(f"{name}: invalid value {getattr(self, name)!r}")
+        if self.family not in FAMILIES:
+            raise ValueError(f"objects: must be one of {FAMILIES}, got {self.family!r}")
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.episodes // self.episodes_per_shard)
+
+    def shard_episodes(self, shard: int) -> range:
+        start = shard * self.episodes_per_shard
+        return range(start, min(start + self.episodes_per_shard, self.episodes))
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["num_objects"] = list(self.num_objects)
+        return d
+
+
+def episode_seed(seed: int, index: int, attempt: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([int(seed), int(index), int(attempt)])
+
+
+def make_env(cfg: CollectConfig):
+    from vfmpc.sim import PushEnv
+
+    return PushEnv(image_size=cfg.image_size, num_objects=cfg.num_objects,
+                   object_family=cfg.family, lift=cfg.lift)
+
+
+def run_episode(env, cfg: CollectConfig, index: int, robot: int | None = None
+                ) -> dict[str, Any]:
+    """One random-push episode, identical for a given (seed, index) wherever it runs;
+    ``robot`` overrides the seeded camera id (previews only)."""
+    from vfmpc.data.pushes import RandomPusher, moved_objects
+    from vfmpc.sim.scene import sample_scene
+
+    for attempt in range(MAX_ATTEMPTS):
+        seq = episode_seed(cfg.seed, index, attempt)
+        seed_value = int(seq.generate_state(1, np.uint64)[0] >> np.uint64(1))
+        rng = np.random.default_rng(seq)
+        drawn_robot = int(rng.integers(cfg.num_robots))
+        robot = drawn_robot if robot is None else robot
+        n = int(rng.integers(cfg.num_objects[0], cfg.num_objects[1] + 1))
+        scene = sample_scene(rng, cfg.family, n, robot,
+                             pusher_near_object_prob=PUSHER_NEAR_OBJECT_PROB)
+        obs, info = env.reset(seed=seed_value, options={"scene": scene})
+        policy = RandomPusher(rng)
+        images = [obs["image"]]
+        states = [obs["state"]]
+        poses = [info["object_poses"]]
+        actions = []
+        ok = True
+        for _ in range(cfg.steps):
+            action = policy.action(env)
+            obs, _, _, truncated, info = env.step(action)
+            if truncated:
+                ok = False
+                break
+            actions.append(action)
+            images.append(obs["image"])
+            states.append(obs["state"])
+            poses.append(info["object_poses"])
+        if ok:
+            poses_arr = np.stack(poses)
+            moved = np.array([moved_objects(poses_arr[t], poses_arr[t + 1]).any()
+                              for t in range(cfg.steps)])
+            return {"images": np.stack(images), "actions": np.stack(actions),
+                    "states": np.stack(states), "robot": robot, "seed": seed_value,
+                    "object_poses": poses_arr, "moved": moved, "scene": scene}
+    raise RuntimeError(f"episode {index}: an object left the table in {MAX_ATTEMPTS} attempts")
+
+
+def _pack_shard(cfg: CollectConfig, episodes: list[dict[str, Any]], indices: range
+                ) -> tuple[dict[str, np.ndarray], list[str]]:
+    from vfmpc.sim.objects import SHAPES
+
+    e, n_max, t = len(episodes), cfg.num_objects[1], cfg.steps
+    arrays: dict[str, np.ndarray] = {
+        "images": np.stack([ep["images"] for ep in episodes]).astype(np.uint8),
+        "actions": np.stack([ep["actions"] for ep in episodes]).astype(np.float32),
+        "states": np.stack([ep["states"] for ep in episodes]).astype(np.float32),
+        "robot": np.array([ep["robot"] for ep in episodes], dtype=np.int32),
+        "seeds": np.array([ep["seed"] for ep in episodes], dtype=np.int64),
+        "episode_index": np.array(list(indices), dtype=np.int64),
+        "object_count": np.array([len(ep["scene"].objects) for ep in episodes], dtype=np.int32),
+        "object_shape": np.full((e, n_max), -1, dtype=np.int8),
+        "object_size": np.full((e, n_max, 4), np.nan, dtype=np.float32),
+        "object_rgba": np.full((e, n_max, 4), np.nan, dtype=np.float32),
+        "object_mass": np.full((e, n_max), np.nan, dtype=np.float32),
+        "object_friction": np.full((e, n_max), np.nan, dtype=np.float32),
+        "object_poses": np.full((e, t + 1, n_max, 3), np.nan, dtype=np.float32),
+        "object_moved": np.stack([ep["moved"] for ep in episodes]).astype(bool),
+    }
+    for i, ep in enumerate(episodes):
+        for j, obj in enumerate(ep["scene"].objects):
+            arrays["object_shape"][i, j] = SHAPES.index(obj.shape)
+            arrays["object_size"][i, j, :obj.size.size] = obj.size
+            arrays["object_rgba"][i, j] = obj.rgba
+            arrays["object_mass"][i, j] = obj.mass
+            arrays["object_friction"][i, j] = obj.friction
+        arrays["object_poses"][i, :, :ep["object_poses"].shape[1]] = ep["object_poses"]
+    scenes = [json.dumps(ep["scene"].to_dict()) for ep in episodes]
+    return arrays, scenes
+
+
+_WORKER_ENV: dict[tuple, Any] = {}
+
+
+def collect_shard(cfg: CollectConfig, shard: int, out_dir: str) -> dict[str, float]:
+    """Generate and write one shard; returns counts for the summary. Runs in a worker."""
+    import mujoco
+
+    from vfmpc.sim import env as sim_env
+    from vfmpc.sim.objects import SHAPES
+
+    key = (cfg.image_size, cfg.lift, cfg.num_objects, cfg.family)
+    if key not in _WORKER_ENV:  # one env (one EGL context) per worker process
+        _WORKER_ENV[key] = make_env(cfg)
+    env = _WORKER_ENV[key]
+    start = time.perf_counter()
+    indices = cfg.shard_episodes(shard)
+    episodes = [run_episode(env, cfg, i) for i in indices]
+    arrays, scenes = _pack_shard(cfg, episodes, indices)
+    attrs = {"format_version": shard_io.FORMAT_VERSION, "image_size": cfg.image_size,
+             "steps": cfg.steps, "family": cfg.family, "action_dim": arrays["actions"].shape[2],
+             "state_dim": arrays["states"].shape[2], "lift": cfg.lift,
+             "max_step": sim_env.MAX_STEP, "control_dt": sim_env.CONTROL_DT, "seed": cfg.seed,
+             "shard_index": shard, "first_episode": indices.start, "episodes": len(indices),
+             "shape_names": shard_io.shape_names_json(SHAPES),
+             "mujoco_version": mujoco.__version__}
+    shard_io.write_shard(Path(out_dir) / shard_io.shard_name(shard), arrays, scenes, attrs)
+    return {"episodes": len(indices), "frames": float(arrays["images"].shape[0] * arrays["images"].shape[1]),
+            "steps": float(arrays["object_moved"].size),
+            "moved": float(arrays["object_moved"].sum()), "seconds": time.perf_counter() - start}
+
+
+def _check_manifest(out: Path, cfg: CollectConfig) -> None:
+    path = out / MANIFEST
+    wanted = cfg.to_json()
+    if path.exists():
+        try:
+            existing = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: unreadable collection manifest ({exc})") from exc
+        if existing != wanted:
+            diff = sorted(k for k in set(existing) | set(wanted) if existing.get(k) != wanted.get(k))
+            raise ValueError(f"--out {out}: holds a collection made with different settings "
+                             f"({', '.join(diff)}); use a new folder")
+        return
+    tmp = path.with_name(MANIFEST + shard_io.TEMP_MARK + str(os.getpid()))
+    tmp.write_text(json.dumps(wanted, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def motion_share(out: Path) -> tuple[float, int]:
+    """Share of steps in which an object moved, over every shard in ``out``."""
+    import h5py
+
+    moved = total = 0
+    for path in shard_io.list_shards(out):
+        try:
+            with h5py.File(path, "r") as f:
+                flags = f["object_moved"][()]
+        except (OSError, KeyError) as exc:
+            raise shard_io.ShardError(f"{path}: corrupt or truncated shard ({exc})") from exc
+        moved += int(flags.sum())
+        total += int(flags.size)
+    return (moved / total if total else float("nan")), total
+
+
+def collect(cfg: CollectConfig, out: Path, workers: int = 1, progress: bool = True
+            ) -> dict[str, float]:
+    """Collect every missing shard of ``cfg`` into ``out``; returns the run's summary."""
+    from tqdm import tqdm
+
+    cfg.validate()
+    if workers < 1:
+        raise ValueError(f"workers: must be >= 1, got {workers}")
+    out.mkdir(parents=True, exist_ok=True)
+    _check_manifest(out, cfg)
+    shard_io.remove_stale_temporaries(out)
+    todo = []
+    for shard in range(cfg.num_shards):
+        path = out / shard_io.shard_name(shard)
+        if path.exists():
+            header = shard_io.read_header(path)  # a broken finished shard is an error, not skipped
+            if header.get("episodes") != len(cfg.shard_episodes(shard)):
+                raise shard_io.ShardError(f"{path}: holds {header.get('episodes')} episodes, "
+                                          f"expected {len(cfg.shard_episodes(shard))}")
+        else:
+            todo.append(shard)
+    done_episodes = cfg.episodes - sum(len(cfg.shard_episodes(s)) for s in todo)
+    bar = tqdm(total=cfg.episodes, initial=done_episodes, unit="ep", desc="collect",
+               disable=not progress, file=sys.stderr)
+    totals = {"episodes": 0.0, "frames": 0.0, "steps": 0.0, "moved": 0.0}
+    start = time.perf_counter()
+    try:
+        if workers == 1 or len(todo) <= 1:
+            for shard in todo:
+                stats = collect_shard(cfg, shard, str(out))
+                for k in totals:
+                    totals[k] += stats[k]
+                bar.update(int(stats["episodes"]))
+        else:
+            os.environ.setdefault("MUJOCO_GL", "egl")
+            os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+            context = multiprocessing.get_context("spawn")  # a fresh EGL context per worker
+            with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context) as pool:
+                futures = [pool.submit(collect_shard, cfg, shard, str(out)) for shard in todo]
+                for future in as_completed(futures):
+                    stats = future.result()
+                    for k in totals:
+                        totals[k] += stats[k]
+                    bar.update(int(stats["episodes"]))
+    finally:
+        bar.close()
+    totals["seconds"] = time.perf_counter() - start
+    totals["frames_per_s"] = totals["frames"] / totals["seconds"] if totals["frames"] else 0.0
+    totals["skipped_shards"] = float(cfg.num_shards - len(todo))
+    return totals
+
+
+def _num_objects(text: str) -> tuple[int, int]:
+    try:
+        parts = [int(p) for p in text.replace(",", "-").split("-")]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected N or LO-HI, got {text!r}") from exc
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected N or LO-HI, got {text!r}")
+    return parts[0], parts[1]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, help="output folder for the shards")
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=30, help="steps (actions) per episode")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--objects", choices=["train", "novel"], default="train",
+                        help="object family")
+    parser.add_argument("--image-size", type=int, default=64)
+    parser.add_argument("--num-objects", type=_num_objects, default=(1, 3),
+                        help="objects per episode: N or LO-HI (default 1-3)")
+    parser.add_argument("--episodes-per-shard", type=int, default=50)
+    parser.add_argument("--robots", type=int, default=10,
+                        help="camera poses: robot ids drawn from range(ROBOTS)")
+    parser.add_argument("--lift", action="store_true", help="3-D actions with a lift axis")
+    parser.add_argument("--preview", action="store_true",
+                        help="only write OUT/preview.png, a contact sheet of sample frames "
+                             "(train and novel objects, several robot ids)")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.preview:
+        from vfmpc.data.preview import write_contact_sheet
+
+        path = write_contact_sheet(args.out / "preview.png", seed=args.seed,
+                                   image_size=args.image_size, num_objects=args.num_objects)
+        print(f"wrote {path}")
+        return 0
+    cfg = CollectConfig(episodes=args.episodes, steps=args.steps, seed=args.seed,
+                        family=args.objects, image_size=args.image_size,
+                        num_objects=tuple(args.num_objects),
+                        episodes_per_shard=args.episodes_per_shard, num_robots=args.robots,
+                        lift=args.lift)
+    try:
+        totals = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress)
+    except BrokenProcessPool as exc:
+        print(f"vfmpc collect: a worker died ({exc}); rerun the same command to resume",
+              file=sys.stderr)
+        return 1
+    except (ValueError, shard_io.ShardError) as exc:
+        print(f"vfmpc collect: {exc}", file=sys.stderr)
+        return 2
+    share, steps = motion_share(args.out)
+    print(f"collected {int(totals['episodes'])} episodes ({int(totals['frames'])} frames) in "
+          f"{totals['seconds']:.1f} s: {totals['frames_per_s']:.0f} frames/s with "
+          f"{args.workers} worker(s); skipped {int(totals['skipped_shards'])} finished shard(s)")
+    print(f"object-motion share: {share:.3f} of {steps} steps moved an object (all shards in {args.out})")
+    return 0

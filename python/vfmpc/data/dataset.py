@@ -1,0 +1,145 @@
+"""``PushDataset``: training windows over collected shards (torch ``Dataset``)."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from vfmpc.data.shards import ShardError, list_shards, read_header
+
+
+def split_shards(paths: list[Path], split: str, val_fraction: float) -> list[Path]:
+    """Deterministic train/val split by shard: the last ``round(val_fraction * n)`` shards
+    in index order (at least one when ``val_fraction > 0`` and there are two or more) are
+    the validation set."""
+    if split not in ("train", "val", "all"):
+        raise ValueError(f"split: must be 'train', 'val' or 'all', got {split!r}")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction: must be in [0, 1), got {val_fraction}")
+    if split == "all":
+        return list(paths)
+    n = len(paths)
+    n_val = 0 if val_fraction == 0 or n < 2 else min(max(1, round(val_fraction * n)), n - 1)
+    if split == "val":
+        if n_val == 0:
+            raise ValueError(f"split='val' needs at least 2 shards and val_fraction > 0 "
+                             f"(found {n} shard(s), val_fraction={val_fraction})")
+        return list(paths[n - n_val:])
+    return list(paths[:n - n_val])
+
+
+class PushDataset(Dataset):
+    """Windows of ``seq_len`` consecutive frames from every episode of the shards in ``root``.
+
+    Item ``i`` is a dict:
+
+    =============  ======================  =========================================
+    ``images``     float32 [L, 3, h, w]    frames in [0, 1]
+    ``actions``    float32 [L-1, A]        ``actions[t]`` leads from frame t to t+1
+    ``states``     float32 [L, S]          pusher (x, y, z) per frame
+    =============  ======================  =========================================
+
+    Windows start every ``stride`` frames. Files are opened lazily, once per process (so the
+    dataset works with ``DataLoader(num_workers>0)``); ``in_memory=True`` reads every image
+    up front instead. The split is by shard (see :func:`split_shards`). An unreadable or
+    inconsistent shard raises ``ShardError`` (a ``ValueError``) naming the file; nothing is
+    skipped silently.
+    """
+
+    def __init__(self, root: str | os.PathLike, seq_len: int, split: str = "train",
+                 val_fraction: float = 0.1, stride: int = 1, in_memory: bool = False) -> None:
+        root = Path(root)
+        if not root.is_dir():
+            raise ValueError(f"root: {root} is not a folder")
+        if isinstance(seq_len, bool) or not isinstance(seq_len, int) or seq_len < 2:
+            raise ValueError(f"seq_len: expected an integer >= 2, got {seq_len!r}")
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride: expected an integer >= 1, got {stride!r}")
+        all_paths = list_shards(root)
+        if not all_paths:
+            raise ValueError(f"root: no shard-*.h5 files in {root}")
+        self.paths = split_shards(all_paths, split, val_fraction)
+        self.seq_len = seq_len
+        self.split = split
+        headers = [read_header(p) for p in self.paths]
+        first = headers[0]
+        for path, header in zip(self.paths, headers):
+            for key in ("image_size", "action_dim", "state_dim"):
+                if header.get(key) != first.get(key):
+                    raise ShardError(f"{path}: {key}={header.get(key)} differs from "
+                                     f"{self.paths[0].name} ({first.get(key)})")
+        self.image_size = int(first["image_size"])
+        self.action_dim = int(first["action_dim"])
+        self.state_dim = int(first["state_dim"])
+        index = []
+        for shard_id, header in enumerate(headers):
+            episodes, frames = header["shapes"]["images"][:2]
+            if frames < seq_len:
+                raise ValueError(f"seq_len: {seq_len} is longer than the {frames} frames per "
+                                 f"episode of {self.paths[shard_id]}")
+            for episode in range(episodes):
+                for start in range(0, frames - seq_len + 1, stride):
+                    index.append((shard_id, episode, start))
+        self._index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
+        self._files: dict[int, Any] = {}
+        self._pid: int | None = None
+        self._images: list[np.ndarray] | None = None
+        if in_memory:
+            self._images = [self._read(i, "images", slice(None)) for i in range(len(self.paths))]
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def _file(self, shard_id: int):
+        import h5py
+
+        if self._pid != os.getpid():  # h5py handles must not cross a fork
+            self._files = {}
+            self._pid = os.getpid()
+        f = self._files.get(shard_id)
+        if f is None:
+            try:
+                f = h5py.File(self.paths[shard_id], "r")
+            except OSError as exc:
+                raise ShardError(f"{self.paths[shard_id]}: cannot open shard ({exc})") from exc
+            self._files[shard_id] = f
+        return f
+
+    def _read(self, shard_id: int, name: str, where: Any) -> np.ndarray:
+        try:
+            return self._file(shard_id)[name][where]
+        except ShardError:
+            raise
+        except (OSError, KeyError, ValueError) as exc:
+            raise ShardError(f"{self.paths[shard_id]}: corrupt or truncated shard while reading "
+                             f"{name!r} ({exc})") from exc
+
+    def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
+        if not -len(self) <= item < len(self):
+            raise IndexError(f"index {item} out of range for {len(self)} windows")
+        shard_id, episode, start = (int(v) for v in self._index[item])
+        window = slice(start, start + self.seq_len)
+        if self._images is not None:
+            frames = self._images[shard_id][episode, window]
+        else:
+            frames = self._read(shard_id, "images", (episode, window))
+        actions = self._read(shard_id, "actions", (episode, slice(start, start + self.seq_len - 1)))
+        states = self._read(shard_id, "states", (episode, window))
+        images = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+        return {"images": images, "actions": torch.from_numpy(actions.astype(np.float32)),
+                "states": torch.from_numpy(states.astype(np.float32))}
+
+    def close(self) -> None:
+        for f in self._files.values():
+            f.close()
+        self._files = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_files"] = {}
+        state["_pid"] = None
+        return state

@@ -1,0 +1,75 @@
+"""Random pushes for self-supervised data collection (the paper's random pushing policy).
+
+Every step draws a new random commanded target for the pusher. To make a good share of the
+steps move something, the targets are biased: most of the time they lie a few centimetres
+*beyond* the centre of a "focus" object (seen from the pusher), so the pusher drives through
+it; the focus object persists for a few steps; the rest of the time the target is anywhere in
+the bin. Uses ground-truth object positions, which is fine for collecting data (the paper's
+robots pushed randomly in cluttered bins, so contacts were frequent by construction).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from vfmpc.sim.scene import PUSHER_LIMIT
+
+
+def yaw_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest signed angle a - b."""
+    return (a - b + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def moved_objects(before: np.ndarray, after: np.ndarray, min_shift: float = 0.002,
+                  min_turn: float = 0.03) -> np.ndarray:
+    """bool [N]: which objects moved more than ``min_shift`` m or turned more than
+    ``min_turn`` rad between two pose arrays [N, 3] of (x, y, yaw)."""
+    shift = np.linalg.norm(after[:, :2] - before[:, :2], axis=1)
+    turn = np.abs(yaw_difference(after[:, 2], before[:, 2]))
+    return (shift > min_shift) | (turn > min_turn)
+
+
+class RandomPusher:
+    """Biased random pushes; ``action(env)`` returns the next action in [-1, 1]."""
+
+    def __init__(self, rng: np.random.Generator, toward_object_prob: float = 0.85,
+                 keep_focus_prob: float = 0.85, action_noise: float = 0.25,
+                 lift_prob: float = 0.1) -> None:
+        self.rng = rng
+        self.toward_object_prob = toward_object_prob
+        self.keep_focus_prob = keep_focus_prob
+        self.action_noise = action_noise
+        self.lift_prob = lift_prob
+        self._focus: int | None = None
+
+    def reset(self) -> None:
+        self._focus = None
+
+    def _target(self, env) -> np.ndarray:
+        rng = self.rng
+        poses = env.object_poses()
+        if rng.random() >= self.toward_object_prob or len(poses) == 0:
+            self._focus = None
+            return rng.uniform(-PUSHER_LIMIT, PUSHER_LIMIT, size=2)
+        if self._focus is None or self._focus >= len(poses) or rng.random() >= self.keep_focus_prob:
+            self._focus = int(rng.integers(len(poses)))
+        centre = poses[self._focus, :2]
+        pusher = env.pusher_target[:2]
+        direction = centre - pusher
+        dist = float(np.linalg.norm(direction))
+        direction = direction / dist if dist > 1e-6 else rng.normal(size=2)
+        direction /= np.linalg.norm(direction)
+        overshoot = rng.uniform(0.02, 0.08)
+        return centre + overshoot * direction + rng.normal(0.0, 0.015, size=2)
+
+    def action(self, env) -> np.ndarray:
+        target = np.clip(self._target(env), -PUSHER_LIMIT, PUSHER_LIMIT)
+        delta = (target - env.pusher_target[:2]) / env.max_step
+        norm = float(np.linalg.norm(delta))
+        if norm > 1.0:  # full speed towards the target, not just along the larger axis
+            delta /= norm
+        delta = delta * self.rng.uniform(0.6, 1.0) + self.rng.normal(0.0, self.action_noise, size=2)
+        action = np.clip(delta, -1.0, 1.0)
+        if env.lift:
+            lift = 1.0 if self.rng.random() < self.lift_prob else -1.0
+            action = np.append(action, np.clip(lift + self.rng.normal(0.0, 0.2), -1.0, 1.0))
+        return action.astype(np.float32)
