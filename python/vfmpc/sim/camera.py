@@ -16,7 +16,7 @@ import numpy as np
 # about 48 degrees; chosen so the whole bin stays in view for every robot perturbation.
 NOMINAL_POS = np.array([0.0, -0.48, 0.54])
 NOMINAL_TARGET = np.array([0.0, -0.02, 0.0])
-NOMINAL_FOVY_DEG = 40.0
+NOMINAL_FOVY_DEG = 43.0
 # Per-robot perturbation ranges (uniform, +-).
 POS_JITTER = 0.025          # metres, each axis
 TARGET_JITTER = 0.015       # metres, x and y

@@ -376,7 +376,7 @@ class PushEnv(gym.Env):
         if self.lift:
             target[2] = np.clip(target[2] + a[2] * self.max_lift_step, PUSHER_Z0, PUSHER_LIFT)
         saved = self._snapshot()
-        nan_warnings = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+        nan_warnings = self._instability_warnings()
         # ramp the servo set-point over the step so the rod moves smoothly
         start_ctrl, end_ctrl = self._ctrl(start_target), self._ctrl(target)
         for k in range(1, self.substeps + 1):
@@ -384,7 +384,7 @@ class PushEnv(gym.Env):
             mujoco.mj_step(m, d)
         self._target = target
         self._steps += 1
-        physics_nan = (int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number) != nan_warnings
+        physics_nan = (self._instability_warnings() != nan_warnings
                        or not np.all(np.isfinite(d.qpos)) or not np.all(np.isfinite(d.qvel)))
         if physics_nan:
             self._restore(saved)
@@ -394,6 +394,13 @@ class PushEnv(gym.Env):
         info = self._info(out_of_table, physics_nan, time_limit)
         info["truncated"] = bool(out_of_table or physics_nan or time_limit)
         return info
+
+    def _instability_warnings(self) -> int:
+        # MuJoCo resets the data itself when qpos/qvel/qacc blow up; these count the resets
+        w = self.data.warning
+        return sum(int(w[k].number) for k in (mujoco.mjtWarning.mjWARN_BADQPOS,
+                                              mujoco.mjtWarning.mjWARN_BADQVEL,
+                                              mujoco.mjtWarning.mjWARN_BADQACC))
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         info = self.advance(action)
