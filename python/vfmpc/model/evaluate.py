@@ -1,0 +1,173 @@
+"""``vfmpc model-eval``: PSNR and SSIM of open-loop H-step predictions against the ground truth,
+next to the copy-last-frame baseline, on the episodes of a data directory.
+
+Each sequence gives the model its first two frames and states and all of its actions; from
+then on the model only sees its own predictions. PSNR@H (SSIM@H) is the mean over predicted
+steps 1…H, then over sequences. ``--gif`` writes, per sequence, frames of
+[ground truth | prediction | the two strongest kernel masks].
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from vfmpc.model.cdna import CDNA, CONTEXT_FRAMES
+from vfmpc.model.checkpoint import load_model
+from vfmpc.model.metrics import score_rollout
+from vfmpc.model.predictor import choose_device, configure_threads
+
+DEFAULT_HORIZONS = (3, 8)
+GIF_SCALE = 3  # nearest-neighbour upscaling so 64×64 frames are visible
+
+
+def parse_horizons(text: str) -> tuple[int, ...]:
+    try:
+        hs = tuple(sorted({int(x) for x in text.split(",") if x.strip()}))
+    except ValueError:
+        raise ValueError(f"--horizons must be comma-separated positive integers, got {text!r}") from None
+    if not hs or hs[0] < 1:
+        raise ValueError(f"--horizons must be comma-separated positive integers, got {text!r}")
+    return hs
+
+
+def evaluate_model(model: CDNA, dataset: Any, horizons: tuple[int, ...], batch: int = 32,
+                   device: torch.device | None = None, max_sequences: int | None = None) -> dict[str, Any]:
+    """Scores of `model` and copy-last on `dataset` (PushDataset layout, ≥ 2 + max(horizons) frames)."""
+    device = device or torch.device("cpu")
+    n = len(dataset) if max_sequences is None else min(max_sequences, len(dataset))
+    if n == 0:
+        raise ValueError("no sequences to evaluate")
+    loader = DataLoader(Subset(dataset, range(n)), batch_size=batch, shuffle=False)
+    parts: dict[str, list[torch.Tensor]] = {"model_psnr": [], "model_ssim": [], "copy_psnr": [], "copy_ssim": []}
+    model.eval()
+    for sample in loader:
+        images = torch.as_tensor(sample["images"], dtype=torch.float32, device=device)
+        states = torch.as_tensor(sample["states"], dtype=torch.float32, device=device)
+        actions = torch.as_tensor(sample["actions"], dtype=torch.float32, device=device)
+        if images.shape[1] < CONTEXT_FRAMES + max(horizons):
+            raise ValueError(f"sequences have {images.shape[1]} frames; horizon {max(horizons)} needs {CONTEXT_FRAMES + max(horizons)}")
+        s = score_rollout(model, images, states, actions)
+        for key in parts:
+            parts[key].append(getattr(s, key).cpu())
+    per_step = {k: torch.cat(v) for k, v in parts.items()}  # [N, steps]
+
+    def summarise(prefix: str) -> dict[str, Any]:
+        psnr, ssim = per_step[f"{prefix}_psnr"], per_step[f"{prefix}_ssim"]
+        return {
+            "psnr": {str(h): float(psnr[:, :h].mean()) for h in horizons},
+            "ssim": {str(h): float(ssim[:, :h].mean()) for h in horizons},
+            "psnr_per_step": [float(x) for x in psnr.mean(dim=0)],
+            "ssim_per_step": [float(x) for x in ssim.mean(dim=0)],
+        }
+
+    return {"model": summarise("model"), "copy_last": summarise("copy"), "sequences": n,
+            "horizons": list(horizons), "metric": "mean over predicted steps 1..H, then over sequences"}
+
+
+def format_table(result: dict[str, Any]) -> str:
+    hs = [str(h) for h in result["horizons"]]
+    header = f"{'':<12}" + "".join(f"{'PSNR@' + h:>10}" for h in hs) + "".join(f"{'SSIM@' + h:>10}" for h in hs)
+    lines = [header]
+    for name, key in (("model", "model"), ("copy-last", "copy_last")):
+        r = result[key]
+        lines.append(f"{name:<12}" + "".join(f"{r['psnr'][h]:>10.2f}" for h in hs) + "".join(f"{r['ssim'][h]:>10.4f}" for h in hs))
+    m, c = result["model"], result["copy_last"]
+    lines.append(f"{'gain':<12}" + "".join(f"{m['psnr'][h] - c['psnr'][h]:>+10.2f}" for h in hs)
+                 + "".join(f"{m['ssim'][h] - c['ssim'][h]:>+10.4f}" for h in hs))
+    lines.append(f"({result['sequences']} sequences; {result['metric']})")
+    return "\n".join(lines)
+
+
+def _to_uint8(chw: np.ndarray) -> np.ndarray:
+    return (np.clip(chw.transpose(1, 2, 0), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def _mask_tile(mask: np.ndarray) -> np.ndarray:
+    gray = (np.clip(mask, 0, 1) * 255 + 0.5).astype(np.uint8)
+    return np.repeat(gray[:, :, None], 3, axis=2)
+
+
+def write_gifs(model: CDNA, dataset: Any, out_dir: Path, count: int, device: torch.device) -> list[Path]:
+    """GIFs of [ground truth | prediction | two strongest kernel masks] for `count` sequences."""
+    import imageio.v2 as imageio
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    model.eval()
+    for i in range(min(count, len(dataset))):
+        item = dataset[i]
+        images = torch.as_tensor(np.asarray(item["images"]), dtype=torch.float32, device=device)[None]
+        states = torch.as_tensor(np.asarray(item["states"]), dtype=torch.float32, device=device)[None]
+        actions = torch.as_tensor(np.asarray(item["actions"]), dtype=torch.float32, device=device)[None]
+        with torch.no_grad():
+            outputs = model.rollout(images, states, actions)
+        truth = images[0].cpu().numpy()
+        h, w = truth.shape[2:]
+        if outputs[0].masks is not None:
+            masks = torch.stack([o.masks[0] for o in outputs]).cpu().numpy()  # [steps, C+1, h, w]
+            strongest = np.argsort(-masks[:, 1:].sum(axis=(0, 2, 3)))[:2] + 1
+        else:
+            masks, strongest = None, np.array([], dtype=int)
+        frames = []
+        for t in range(truth.shape[0]):
+            pred = truth[t] if t < CONTEXT_FRAMES else outputs[t - CONTEXT_FRAMES].image[0].cpu().numpy()
+            tiles = [_to_uint8(truth[t]), _to_uint8(pred)]
+            for c in strongest:
+                tiles.append(_mask_tile(masks[t - CONTEXT_FRAMES, c]) if t >= CONTEXT_FRAMES and masks is not None
+                             else np.zeros((h, w, 3), np.uint8))
+            strip = np.concatenate(tiles, axis=1)
+            frames.append(np.repeat(np.repeat(strip, GIF_SCALE, axis=0), GIF_SCALE, axis=1))
+        path = out_dir / f"sequence-{i:03d}.gif"
+        tmp = path.with_name(path.name + ".tmp.gif")
+        imageio.mimsave(tmp, frames, duration=0.4, loop=0)
+        os.replace(tmp, path)
+        paths.append(path)
+    return paths
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", default="default", help="checkpoint path, or 'default' for the shipped one")
+    parser.add_argument("--data", required=True, help="directory of collected HDF5 shards")
+    parser.add_argument("--json", required=True, help="where to write the scores as JSON")
+    parser.add_argument("--gif", default=None, help="directory for prediction GIFs")
+    parser.add_argument("--gif-count", type=int, default=4, help="sequences to draw with --gif")
+    parser.add_argument("--horizons", default=",".join(map(str, DEFAULT_HORIZONS)), help="comma-separated (default 3,8)")
+    parser.add_argument("--split", choices=("all", "train", "val"), default="all")
+    parser.add_argument("--max-sequences", type=int, default=None)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--device", default=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vfmpc.data import PushDataset
+
+    configure_threads()
+    horizons = parse_horizons(args.horizons)
+    if args.batch < 1:
+        raise ValueError(f"--batch must be positive, got {args.batch}")
+    device = choose_device(args.device)
+    model, _ = load_model(args.checkpoint, device=device)
+    seq_len = CONTEXT_FRAMES + max(horizons)
+    # Non-overlapping windows: each scored frame appears once.
+    dataset = PushDataset(args.data, seq_len, split=args.split, stride=seq_len)
+    result = evaluate_model(model, dataset, horizons, batch=args.batch, device=device, max_sequences=args.max_sequences)
+    result["checkpoint"] = str(args.checkpoint)
+    result["data"] = str(args.data)
+    print(format_table(result))
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out)
+    if args.gif:
+        paths = write_gifs(model, dataset, Path(args.gif), args.gif_count, device)
+        print(f"wrote {len(paths)} GIFs to {args.gif}", file=sys.stderr)
+    return 0

@@ -1,0 +1,540 @@
+"""``vfmpc train``: fit the CDNA model to collected push episodes.
+
+Adam, an L2 image loss over the predicted frames plus a small L2 state loss, two context
+frames, scheduled sampling with Finn et al.'s inverse-sigmoid schedule.
+
+Exact resumption: every random choice is a function of (seed, step, rank) — the data order is
+a seeded permutation per epoch, the scheduled-sampling draws use a generator seeded per step —
+so a training checkpoint (weights, Adam state, step, RNG states) is all that a resumed run
+needs to continue exactly as an uninterrupted one; steps done after the last checkpoint are
+recomputed identically.
+
+Multi-process: ``torchrun --nproc_per_node=2 -m vfmpc.model.train ...`` trains with
+DistributedDataParallel (gloo on CPU, NCCL on GPUs); each rank takes its slice of the global
+batch, so the global batch is ``--batch`` × world size.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset
+
+from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters, ground_truth_count
+from vfmpc.model.checkpoint import (
+    FORMAT,
+    VERSION,
+    CheckpointError,
+    atomic_torch_save,
+    load_model_state,
+    read_checkpoint,
+    save_weights,
+)
+from vfmpc.model.metrics import score_rollout
+from vfmpc.model.predictor import choose_device, configure_threads
+
+CHECKPOINT_NAME = "checkpoint.pt"  # full training state, latest
+WEIGHTS_NAME = "model.pt"  # weights-only, what load_predictor reads
+LOG_NAME = "log.csv"
+SUMMARY_NAME = "summary.json"
+LOG_FIELDS = [
+    "step", "epoch", "loss", "image_loss", "state_loss", "train_psnr", "ground_truth_fraction",
+    "lr", "elapsed_s", "val_mse", "val_psnr_h3", "val_copy_psnr_h3", "val_ssim_h3",
+]
+# Settings that must agree between a checkpoint and a resumed run for exact continuation.
+RESUME_KEYS = ("seed", "batch", "seq_len", "lr", "ss_k", "state_loss_weight", "world_size")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    steps: int
+    batch: int = 16  # per process
+    seq_len: int = 10
+    lr: float = 1e-3
+    seed: int = 0
+    ss_k: float = 400.0  # scheduled-sampling k; inf = always feed the ground truth
+    state_loss_weight: float = 0.1
+    checkpoint_every: int = 200
+    val_every: int = 200
+    val_sequences: int = 128
+    workers: int = 0
+    max_minutes: float | None = None
+    world_size: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch", "checkpoint_every", "val_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if not isinstance(self.seq_len, int) or self.seq_len <= CONTEXT_FRAMES:
+            raise ValueError(f"seq_len must be an integer > {CONTEXT_FRAMES}, got {self.seq_len!r}")
+        if not self.lr > 0 or not math.isfinite(self.lr):
+            raise ValueError(f"lr must be positive, got {self.lr!r}")
+        if not self.ss_k > 0:
+            raise ValueError(f"ss_k must be positive (or inf), got {self.ss_k!r}")
+        if not self.state_loss_weight >= 0:
+            raise ValueError(f"state_loss_weight must be >= 0, got {self.state_loss_weight!r}")
+        if self.workers < 0 or self.val_sequences < 0:
+            raise ValueError("workers and val_sequences must be >= 0")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise ValueError(f"max_minutes must be positive, got {self.max_minutes!r}")
+
+
+# ---------------------------------------------------------------- determinism helpers
+
+
+def derived_seed(*parts: int) -> int:
+    """A 63-bit seed from several integers (numpy's SeedSequence mixes them well)."""
+    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(2, np.uint64)[0] >> 1)
+
+
+def global_batch_indices(step: int, num_items: int, global_batch: int, seed: int) -> list[int]:
+    """Item indices of training step `step`: epochs are seeded permutations, each cut into
+    num_items // global_batch batches (the remainder of an epoch is skipped)."""
+    per_epoch = num_items // global_batch
+    epoch, offset = divmod(step, per_epoch)
+    gen = torch.Generator().manual_seed(derived_seed(seed, 1, epoch))
+    perm = torch.randperm(num_items, generator=gen)
+    return perm[offset * global_batch : (offset + 1) * global_batch].tolist()
+
+
+class StepBatchSampler:
+    """Yields this rank's slice of the global batch for steps start … stop−1."""
+
+    def __init__(self, start: int, stop: int, num_items: int, batch: int, rank: int, world: int, seed: int) -> None:
+        if num_items < batch * world:
+            raise ValueError(f"the training set has {num_items} sequences, fewer than one global batch ({batch * world})")
+        self.start, self.stop = start, stop
+        self.num_items, self.batch, self.rank, self.world, self.seed = num_items, batch, rank, world, seed
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    def __iter__(self) -> Iterator[list[int]]:
+        for step in range(self.start, self.stop):
+            idx = global_batch_indices(step, self.num_items, self.batch * self.world, self.seed)
+            yield idx[self.rank * self.batch : (self.rank + 1) * self.batch]
+
+
+def rng_snapshot() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+        "python": list(random.getstate()[1]),
+    }
+
+
+def rng_restore(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    random.setstate((3, tuple(state["python"]), None))
+
+
+# ---------------------------------------------------------------- data
+
+
+def to_batch(sample: dict[str, Any], device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    images = torch.as_tensor(sample["images"], dtype=torch.float32).to(device)
+    states = torch.as_tensor(sample["states"], dtype=torch.float32).to(device)
+    actions = torch.as_tensor(sample["actions"], dtype=torch.float32).to(device)
+    return images, states, actions
+
+
+def infer_model_dims(dataset: Dataset) -> tuple[int, int, int]:
+    """(image_size, action_dim, state_dim) from the first sequence of a dataset."""
+    if len(dataset) == 0:  # type: ignore[arg-type]
+        raise ValueError("the dataset is empty")
+    item = dataset[0]
+    images, actions, states = np.asarray(item["images"]), np.asarray(item["actions"]), np.asarray(item["states"])
+    if images.ndim != 4 or images.shape[1] != 3 or images.shape[2] != images.shape[3]:
+        raise ValueError(f"dataset images must be [L, 3, h, h], got {images.shape}")
+    return int(images.shape[2]), int(actions.shape[-1]), int(states.shape[-1])
+
+
+# ---------------------------------------------------------------- distributed
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed() -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    dist.init_process_group(backend=backend)
+    return Dist(rank=dist.get_rank(), world=dist.get_world_size(), local_rank=int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def parameter_digest(model: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for name, p in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(p.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------- logging
+
+
+class CsvLog:
+    """Append-only CSV of per-step losses and validation metrics; on resume the rows after
+    the checkpoint's step are dropped, so the file reads as one uninterrupted run."""
+
+    def __init__(self, path: Path, resume_step: int | None) -> None:
+        self.path = path
+        rows: list[dict[str, str]] = []
+        if resume_step is not None and path.exists():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if r.get("step") and int(r["step"]) <= resume_step]
+        tmp = path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, path)
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=LOG_FIELDS)
+
+    def write(self, row: dict[str, Any]) -> None:
+        self.writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in LOG_FIELDS})
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def open_tensorboard(out: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # needs the optional tensorboard package
+    except Exception:
+        return None
+    return SummaryWriter(str(out / "tensorboard"))
+
+
+# ---------------------------------------------------------------- validation
+
+
+def validate(model: CDNA, val_set: Dataset | None, settings: TrainSettings, device: torch.device) -> dict[str, float]:
+    if val_set is None or settings.val_sequences == 0 or len(val_set) == 0:  # type: ignore[arg-type]
+        return {}
+    n = min(settings.val_sequences, len(val_set))  # type: ignore[arg-type]
+    loader = DataLoader(torch.utils.data.Subset(val_set, range(n)), batch_size=32, shuffle=False, num_workers=0)
+    scores = {"mse": [], "psnr": [], "copy": [], "ssim": []}
+    was_training = model.training
+    model.eval()
+    for sample in loader:
+        s = score_rollout(model, *to_batch(sample, device))
+        h = min(3, s.model_psnr.shape[1])
+        scores["mse"].append(s.model_mse.mean(dim=1))
+        scores["psnr"].append(s.model_psnr[:, :h].mean(dim=1))
+        scores["copy"].append(s.copy_psnr[:, :h].mean(dim=1))
+        scores["ssim"].append(s.model_ssim[:, :h].mean(dim=1))
+    model.train(was_training)
+    mean = {k: float(torch.cat(v).mean()) for k, v in scores.items()}
+    return {"val_mse": mean["mse"], "val_psnr_h3": mean["psnr"], "val_copy_psnr_h3": mean["copy"], "val_ssim_h3": mean["ssim"]}
+
+
+# ---------------------------------------------------------------- training
+
+
+@dataclass
+class TrainResult:
+    step: int  # steps completed
+    finished: bool  # False when stopped by max_minutes
+    last_loss: float
+    first_loss: float | None
+    val: dict[str, float]
+    elapsed_s: float
+
+
+def _settings_dict(settings: TrainSettings) -> dict[str, Any]:
+    d = dataclasses.asdict(settings)
+    d["ss_k"] = float(d["ss_k"])
+    return d
+
+
+def train(
+    out_dir: str | os.PathLike[str],
+    config: CDNAConfig,
+    settings: TrainSettings,
+    train_set: Dataset,
+    val_set: Dataset | None = None,
+    resume: bool = False,
+    device: str | torch.device | None = None,
+    progress: bool = True,
+    ranks: Dist | None = None,
+) -> TrainResult:
+    """Train (or continue training) into `out_dir`; returns after `settings.steps` steps or
+    when `max_minutes` of wall time have passed (a checkpoint is written either way)."""
+    ranks = ranks or Dist()
+    if settings.world_size != ranks.world:
+        raise ValueError(f"settings.world_size {settings.world_size} differs from the process group ({ranks.world})")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if device is None and ranks.active and torch.cuda.is_available():
+        device = f"cuda:{ranks.local_rank}"
+    dev = choose_device(device)
+    ckpt_path = out / CHECKPOINT_NAME
+
+    torch.manual_seed(settings.seed)
+    model = CDNA(config).to(dev)
+    optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    start_step, elapsed_before = 0, 0.0
+    if resume:
+        if not ckpt_path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        payload = read_checkpoint(ckpt_path)
+        if "optimizer" not in payload or "step" not in payload or "train" not in payload:
+            raise CheckpointError(f"{ckpt_path}: a weights-only checkpoint cannot be resumed from")
+        if payload["config"] != config:
+            raise CheckpointError(
+                f"{ckpt_path}: model config {payload['config'].to_dict()} differs from this run's {config.to_dict()}"
+            )
+        saved = payload["train"]
+        now = _settings_dict(settings)
+        diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in RESUME_KEYS if saved.get(k) != now[k]]
+        if diff:
+            raise CheckpointError(f"{ckpt_path}: training settings differ from the checkpoint ({'; '.join(diff)})")
+        load_model_state(model, payload["model"], ckpt_path)
+        model.to(dev)
+        try:
+            optimiser.load_state_dict(payload["optimizer"])
+        except (ValueError, KeyError) as e:
+            raise CheckpointError(f"{ckpt_path}: optimiser state does not fit the model ({e})") from e
+        start_step = int(payload["step"])
+        elapsed_before = float(payload.get("elapsed_s", 0.0))
+        rng_restore(payload["rng"])
+
+    net: torch.nn.Module = model
+    if ranks.active:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+
+    def save(step: int, elapsed: float) -> None:
+        if not ranks.main:
+            return
+        atomic_torch_save(
+            {
+                "format": FORMAT,
+                "version": VERSION,
+                "config": config.to_json(),
+                "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "optimizer": optimiser.state_dict(),
+                "step": step,
+                "elapsed_s": elapsed,
+                "train": _settings_dict(settings),
+                "rng": rng_snapshot(),
+            },
+            ckpt_path,
+        )
+        save_weights(out / WEIGHTS_NAME, config, model.state_dict())
+
+    log = CsvLog(out / LOG_NAME, start_step if resume else None) if ranks.main else None
+    board = open_tensorboard(out) if ranks.main else None
+    if ranks.main:
+        (out / "config.json").write_text(json.dumps({"model": config.to_dict(), "train": _settings_dict(settings),
+                                                     "parameters": count_parameters(model)}, indent=2))
+
+    sampler = StepBatchSampler(start_step, settings.steps, len(train_set), settings.batch, ranks.rank, ranks.world, settings.seed)  # type: ignore[arg-type]
+    loader = DataLoader(train_set, batch_sampler=sampler, num_workers=settings.workers,
+                        persistent_workers=False, pin_memory=dev.type == "cuda")
+    bar = None
+    if progress and ranks.main:
+        from tqdm import tqdm
+
+        bar = tqdm(total=settings.steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
+
+    t0 = time.monotonic()
+    step = start_step
+    first_loss: float | None = None
+    last_loss = float("nan")
+    val: dict[str, float] = {}
+    per_epoch = len(train_set) // (settings.batch * ranks.world)  # type: ignore[arg-type]
+    finished = True
+    model.train()
+    try:
+        for sample in loader:
+            images, states, actions = to_batch(sample, dev)
+            if images.shape[1] != settings.seq_len:
+                raise ValueError(f"dataset sequences have {images.shape[1]} frames, settings.seq_len is {settings.seq_len}")
+            gen = torch.Generator().manual_seed(derived_seed(settings.seed, 2, step, ranks.rank))
+            chooser = GroundTruthChooser(images.shape[0], step, settings.ss_k, gen, dev)
+            outputs = net(images, states, actions, chooser)
+            pred_images = torch.stack([o.image for o in outputs], dim=1)
+            pred_states = torch.stack([o.state for o in outputs], dim=1)
+            image_loss = torch.mean((pred_images - images[:, CONTEXT_FRAMES:]) ** 2)
+            state_loss = torch.mean((pred_states - states[:, CONTEXT_FRAMES:]) ** 2)
+            loss = image_loss + settings.state_loss_weight * state_loss
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss at step {step}")
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            step += 1
+            last_loss = float(loss.detach())
+            first_loss = last_loss if first_loss is None else first_loss
+            elapsed = elapsed_before + time.monotonic() - t0
+
+            row: dict[str, Any] = {
+                "step": step, "epoch": (step - 1) // per_epoch, "loss": f"{last_loss:.6g}",
+                "image_loss": f"{float(image_loss.detach()):.6g}", "state_loss": f"{float(state_loss.detach()):.6g}",
+                "train_psnr": f"{10 * math.log10(1 / max(float(image_loss.detach()), 1e-10)):.4f}",
+                "ground_truth_fraction": f"{ground_truth_count(images.shape[0], step - 1, settings.ss_k) / images.shape[0]:.4f}",
+                "lr": settings.lr, "elapsed_s": f"{elapsed:.1f}",
+            }
+            if step % settings.val_every == 0 or step == settings.steps:
+                if ranks.main:
+                    val = validate(model, val_set, settings, dev)
+                    row.update({k: f"{v:.6g}" for k, v in val.items()})
+                if ranks.active:
+                    dist.barrier()
+            if log is not None:
+                log.write(row)
+            if board is not None:
+                for key in ("loss", "image_loss", "state_loss", *val.keys()):
+                    if row.get(key) not in (None, ""):
+                        board.add_scalar(key, float(row[key]), step)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{last_loss:.5f}", **({"val_psnr": f"{val['val_psnr_h3']:.2f}"} if "val_psnr_h3" in val else {}))
+
+            stop = settings.max_minutes is not None and elapsed - elapsed_before > settings.max_minutes * 60
+            if ranks.active:  # every rank must stop at the same step
+                flag = torch.tensor([1.0 if stop else 0.0])
+                dist.all_reduce(flag)
+                stop = bool(flag.item() > 0)
+            if step % settings.checkpoint_every == 0 or step == settings.steps or stop:
+                save(step, elapsed)
+            if stop and step < settings.steps:
+                finished = False
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+        if log is not None:
+            log.close()
+        if board is not None:
+            board.close()
+
+    if step == start_step and ranks.main:  # nothing to do (already at settings.steps); keep files consistent
+        save(step, elapsed_before)
+    digest = parameter_digest(model)
+    digests = [digest]
+    if ranks.active:
+        digests = [None] * ranks.world  # type: ignore[list-item]
+        dist.all_gather_object(digests, digest)
+    if ranks.main:
+        summary = {"step": step, "finished": finished, "last_loss": last_loss, "val": val,
+                   "world_size": ranks.world, "rank_parameter_sha256": digests,
+                   "elapsed_s": elapsed_before + time.monotonic() - t0}
+        (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2))
+    return TrainResult(step=step, finished=finished, last_loss=last_loss, first_loss=first_loss, val=val,
+                       elapsed_s=elapsed_before + time.monotonic() - t0)
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="directory of collected HDF5 shards (vfmpc collect --out)")
+    parser.add_argument("--out", required=True, help="run directory: checkpoint.pt, model.pt, log.csv")
+    parser.add_argument("--steps", type=int, required=True, help="total optimiser steps (including resumed ones)")
+    parser.add_argument("--batch", type=int, default=16, help="sequences per step and process (default 16)")
+    parser.add_argument("--seq-len", type=int, default=10, help="frames per training sequence: 2 context + predicted (default 10)")
+    parser.add_argument("--width", type=float, default=1.0, help="multiplier of the conv-LSTM widths 32,32,64,64,128,64,32")
+    parser.add_argument("--transform", choices=("cdna", "dna"), default="cdna")
+    parser.add_argument("--kernel-norm", choices=("relu", "softmax"), default="relu")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--ss-k", type=float, default=400.0,
+                        help="scheduled-sampling k of k/(k+exp(step/k)); 'inf' always feeds the ground truth")
+    parser.add_argument("--state-loss-weight", type=float, default=0.1)
+    parser.add_argument("--checkpoint-every", type=int, default=200)
+    parser.add_argument("--val-every", type=int, default=200)
+    parser.add_argument("--val-sequences", type=int, default=128, help="validation sequences scored at each validation")
+    parser.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out for validation")
+    parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    parser.add_argument("--no-in-memory", action="store_true", help="read frames from the shards per window "
+                        "instead of loading all images up front")
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this much wall time")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (default: CUDA when available)")
+    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from vfmpc.data import PushDataset
+
+    ranks = init_distributed()
+    try:
+        if ranks.active and "VFMPC_THREADS" not in os.environ and not torch.cuda.is_available():
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", ranks.world))))
+        configure_threads()
+        settings = TrainSettings(
+            steps=args.steps, batch=args.batch, seq_len=args.seq_len, lr=args.lr, seed=args.seed, ss_k=args.ss_k,
+            state_loss_weight=args.state_loss_weight, checkpoint_every=args.checkpoint_every,
+            val_every=args.val_every, val_sequences=args.val_sequences, workers=args.workers,
+            max_minutes=args.max_minutes, world_size=ranks.world,
+        )
+        # Training windows start at every frame; validation takes non-overlapping windows.
+        train_set = PushDataset(args.data, args.seq_len, split="train", val_fraction=args.val_fraction,
+                                in_memory=not args.no_in_memory)
+        val_set = (PushDataset(args.data, args.seq_len, split="val", val_fraction=args.val_fraction, stride=args.seq_len)
+                   if args.val_fraction > 0 else None)
+        image_size, action_dim, state_dim = infer_model_dims(train_set)
+        config = CDNAConfig(image_size=image_size, action_dim=action_dim, state_dim=state_dim, width=args.width,
+                            transform=args.transform, kernel_norm=args.kernel_norm)
+        if ranks.main:
+            print(f"vfmpc train: {len(train_set)} training sequences, {len(val_set) if val_set is not None else 0} "
+                  f"validation, {count_parameters(CDNA(config))} parameters, {torch.get_num_threads()} threads, "
+                  f"world size {ranks.world}", file=sys.stderr)
+        result = train(args.out, config, settings, train_set, val_set, resume=args.resume, device=args.device,
+                       progress=not args.no_progress, ranks=ranks)
+        if ranks.main:
+            status = "done" if result.finished else "stopped at the time limit (resume with --resume)"
+            val = ", ".join(f"{k}={v:.4g}" for k, v in result.val.items())
+            print(f"vfmpc train: {status} at step {result.step}, loss {result.last_loss:.5g}"
+                  f"{', ' + val if val else ''}; {result.elapsed_s / 60:.1f} min", file=sys.stderr)
+        return 0
+    finally:
+        if ranks.active:
+            dist.destroy_process_group()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m vfmpc.model.train", description=__doc__.split("\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

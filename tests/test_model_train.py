@@ -1,0 +1,204 @@
+"""Training: the loss goes down, a resumed run equals an uninterrupted one, DDP keeps the
+ranks identical (and equals one process with the whole batch), checkpoint errors are clear."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import vfmpc
+from vfmpc.data import PushDataset
+from vfmpc.model import CDNA, CDNAConfig, CheckpointError, load_model, load_predictor
+from vfmpc.model.checkpoint import atomic_torch_save, read_checkpoint
+from vfmpc.model.metrics import score_rollout
+from vfmpc.model.train import TrainSettings, global_batch_indices, train
+
+from model_synthetic import write_shards
+
+SIZE, SEQ = 16, 6
+CONFIG = CDNAConfig(image_size=SIZE, width=0.25)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    return write_shards(tmp_path_factory.mktemp("shards"), episodes=40, steps=7, size=SIZE, seed=0, per_shard=10)
+
+
+@pytest.fixture(scope="module")
+def train_set(shards):
+    return PushDataset(shards, SEQ, split="train", val_fraction=0.25, in_memory=True)
+
+
+@pytest.fixture(scope="module")
+def val_set(shards):
+    return PushDataset(shards, SEQ, split="val", val_fraction=0.25, stride=SEQ)
+
+
+def settings(**kw) -> TrainSettings:
+    base = dict(steps=8, batch=4, seq_len=SEQ, ss_k=20.0, checkpoint_every=4, val_every=4, val_sequences=8)
+    return TrainSettings(**{**base, **kw})
+
+
+def weights(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, weights_only=True)["model"]
+
+
+def val_mse(model: CDNA, val_set) -> float:
+    batch = torch.utils.data.default_collate([val_set[i] for i in range(len(val_set))])
+    return float(score_rollout(model, batch["images"], batch["states"], batch["actions"]).model_mse.mean())
+
+
+def test_training_lowers_the_validation_loss(tmp_path, train_set, val_set):
+    torch.manual_seed(0)
+    before = val_mse(CDNA(CONFIG), val_set)  # train() initialises with the same seed
+    result = train(tmp_path, CONFIG, settings(steps=30, batch=8, val_every=30, checkpoint_every=30, val_sequences=1000), train_set, val_set,
+                   progress=False)
+    model, _ = load_model(tmp_path / "model.pt")
+    after = val_mse(model, val_set)
+    assert result.finished and result.step == 30
+    assert after < 0.8 * before, (before, after)
+    assert result.val["val_mse"] == pytest.approx(after, rel=1e-4)
+    rows = (tmp_path / "log.csv").read_text().strip().splitlines()
+    assert len(rows) == 31 and rows[0].startswith("step,")
+
+
+class CrashAfter(torch.utils.data.Dataset):
+    """Raises once `limit` items have been read: a stand-in for a killed run."""
+
+    def __init__(self, base, limit: int) -> None:
+        self.base, self.limit, self.reads = base, limit, 0
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i):
+        self.reads += 1
+        if self.reads > self.limit:
+            raise RuntimeError("simulated kill")
+        return self.base[i]
+
+
+def test_resume_after_a_crash_equals_an_uninterrupted_run(tmp_path, train_set, val_set):
+    full, broken = tmp_path / "full", tmp_path / "broken"
+    train(full, CONFIG, settings(steps=10), train_set, val_set, progress=False)
+    crashing = CrashAfter(train_set, limit=6 * 4)  # dies while loading step 7; last checkpoint: step 4
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        train(broken, CONFIG, settings(steps=10), crashing, val_set, progress=False)
+    assert read_checkpoint(broken / "checkpoint.pt")["step"] == 4
+    result = train(broken, CONFIG, settings(steps=10), train_set, val_set, resume=True, progress=False)
+    assert result.step == 10
+    a, b = weights(full / "model.pt"), weights(broken / "model.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    full_opt = torch.load(full / "checkpoint.pt", weights_only=True)["optimizer"]["state"]
+    resumed_opt = torch.load(broken / "checkpoint.pt", weights_only=True)["optimizer"]["state"]
+    for k in full_opt:
+        assert torch.equal(full_opt[k]["exp_avg_sq"], resumed_opt[k]["exp_avg_sq"])
+    # The log reads as one run: steps 1..10 once each, with the same losses.
+    log_a = (full / "log.csv").read_text().splitlines()
+    log_b = (broken / "log.csv").read_text().splitlines()
+    strip = lambda rows: [",".join(r.split(",")[:7]) for r in rows]  # drop elapsed time
+    assert strip(log_a) == strip(log_b)
+
+
+def test_resume_extends_a_finished_run(tmp_path, train_set, val_set):
+    full, staged = tmp_path / "full", tmp_path / "staged"
+    train(full, CONFIG, settings(steps=8), train_set, val_set, progress=False)
+    train(staged, CONFIG, settings(steps=5), train_set, val_set, progress=False)
+    train(staged, CONFIG, settings(steps=8), train_set, val_set, resume=True, progress=False)
+    a, b = weights(full / "model.pt"), weights(staged / "model.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_data_order_is_a_seeded_permutation_per_epoch():
+    seen = [i for step in range(5) for i in global_batch_indices(step, 20, 4, seed=3)]
+    assert sorted(seen) == list(range(20))
+    assert global_batch_indices(7, 20, 4, seed=3) == global_batch_indices(7, 20, 4, seed=3)
+    assert global_batch_indices(0, 20, 4, seed=3) != global_batch_indices(0, 20, 4, seed=4)
+
+
+def test_resume_refuses_mismatches(tmp_path, train_set, val_set):
+    train(tmp_path, CONFIG, settings(steps=2, checkpoint_every=2), train_set, val_set, progress=False)
+    with pytest.raises(CheckpointError, match="model config"):
+        train(tmp_path, CDNAConfig(image_size=SIZE, width=0.5), settings(steps=4), train_set, val_set, resume=True,
+              progress=False)
+    with pytest.raises(CheckpointError, match="batch"):
+        train(tmp_path, CONFIG, settings(steps=4, batch=2), train_set, val_set, resume=True, progress=False)
+    with pytest.raises(FileNotFoundError, match="checkpoint"):
+        train(tmp_path / "empty", CONFIG, settings(steps=4), train_set, val_set, resume=True, progress=False)
+    weights_only = tmp_path / "w"
+    weights_only.mkdir()
+    (weights_only / "checkpoint.pt").write_bytes((tmp_path / "model.pt").read_bytes())
+    with pytest.raises(CheckpointError, match="weights-only"):
+        train(weights_only, CONFIG, settings(steps=4), train_set, val_set, resume=True, progress=False)
+
+
+class NotAllowed:
+    """An arbitrary class: weights_only loading must refuse to unpickle it."""
+
+
+def test_bad_checkpoints_raise_clear_errors(tmp_path, train_set, val_set):
+    train(tmp_path, CONFIG, settings(steps=1, checkpoint_every=1, val_every=1), train_set, val_set, progress=False)
+    good = (tmp_path / "model.pt").read_bytes()
+    cases = {
+        "garbage.pt": b"this is not a checkpoint",
+        "truncated.pt": good[: len(good) // 2],
+    }
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+            load_predictor(tmp_path / name)
+    atomic_torch_save({"weights": torch.zeros(3)}, tmp_path / "foreign.pt")
+    with pytest.raises(CheckpointError, match="format"):
+        load_predictor(tmp_path / "foreign.pt")
+    payload = torch.load(tmp_path / "model.pt", weights_only=True)
+    atomic_torch_save({**payload, "version": 99}, tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="version"):
+        load_predictor(tmp_path / "future.pt")
+    atomic_torch_save({**payload, "config": CDNAConfig(image_size=SIZE, width=0.5).to_json()}, tmp_path / "mismatch.pt")
+    with pytest.raises(CheckpointError, match="do not match"):
+        load_predictor(tmp_path / "mismatch.pt")
+    atomic_torch_save({**payload, "config": '{"image_size": 12}'}, tmp_path / "badconfig.pt")
+    with pytest.raises(CheckpointError, match="config"):
+        load_predictor(tmp_path / "badconfig.pt")
+    torch.save({**payload, "extra": NotAllowed()}, tmp_path / "unsafe.pt")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_predictor(tmp_path / "unsafe.pt")
+    with pytest.raises(FileNotFoundError):
+        load_predictor(tmp_path / "missing.pt")
+    assert load_predictor(tmp_path / "model.pt").config == CONFIG
+
+
+def test_ddp_two_processes_keep_identical_weights_equal_to_one_process(tmp_path, shards):
+    """torchrun with 2 gloo processes × batch 2 against one process × batch 4: the same global
+    batches and (without scheduled-sampling randomness) the same averaged gradients."""
+    common = ["--data", str(shards), "--steps", "3", "--seq-len", str(SEQ), "--width", "0.25", "--ss-k", "inf",
+              "--val-fraction", "0.25", "--val-every", "3", "--val-sequences", "4", "--checkpoint-every", "3",
+              "--no-progress"]
+    package_root = str(Path(vfmpc.__file__).resolve().parents[1])
+    env = {**os.environ, "VFMPC_THREADS": "1", "PYTHONPATH": package_root + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    ddp_out, single_out = tmp_path / "ddp", tmp_path / "single"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+           "-m", "vfmpc.model.train", "--out", str(ddp_out), "--batch", "2", *common]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((ddp_out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["step"] == 3
+    digests = summary["rank_parameter_sha256"]
+    assert len(digests) == 2 and digests[0] == digests[1]
+    proc = subprocess.run([sys.executable, "-m", "vfmpc.model.train", "--out", str(single_out), "--batch", "4", *common],
+                          env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    a, b = weights(ddp_out / "model.pt"), weights(single_out / "model.pt")
+    torch.manual_seed(0)
+    init = CDNA(CONFIG).state_dict()
+    assert any(not torch.equal(a[k], init[k]) for k in a)  # it trained
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=2e-5, rtol=1e-4)
