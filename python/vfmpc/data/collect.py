@@ -39,7 +39,7 @@ class CollectConfig:
     family: str = "train"
     image_size: int = 64
     num_objects: tuple[int, int] = (1, 3)
-    episodes_per_shard: int = 50
+    episodes_per_shard: int = 25
     num_robots: int = 10
     lift: bool = False
 
@@ -300,7 +300,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--num-objects", type=_num_objects, default=(1, 3),
                         help="objects per episode: N or LO-HI (default 1-3)")
-    parser.add_argument("--episodes-per-shard", type=int, default=50)
+    parser.add_argument("--episodes-per-shard", type=int, default=25,
+                        help="episodes per shard file (the train/val split is by shard)")
     parser.add_argument("--robots", type=int, default=10,
                         help="camera poses: robot ids drawn from range(ROBOTS)")
     parser.add_argument("--lift", action="store_true", help="3-D actions with a lift axis")
