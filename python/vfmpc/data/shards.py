@@ -114,7 +114,8 @@ def list_shards(root: Path) -> list[Path]:
 
 def remove_stale_temporaries(root: Path) -> list[Path]:
     """Delete leftovers of interrupted writes (a killed worker cannot clean up)."""
-    stale = sorted(Path(root).glob(f"shard-*.h5{TEMP_MARK}*"))
+    root = Path(root)
+    stale = sorted([*root.glob(f"shard-*.h5{TEMP_MARK}*"), *root.glob(f"*.json{TEMP_MARK}*")])
     for p in stale:
         p.unlink(missing_ok=True)
     return stale
