@@ -73,6 +73,14 @@ def test_bad_actions_raise(env):
     env.step([0.0, 0.0])  # still usable afterwards
 
 
+def test_max_episode_steps_truncates_with_flag():
+    e = PushEnv(image_size=16, max_episode_steps=3)
+    e.reset(seed=0)
+    flags = [e.step([0.0, 0.0])[3] for _ in range(3)]
+    assert flags == [False, False, True]
+    e.close()
+
+
 def test_step_before_reset_raises():
     e = PushEnv(image_size=16)
     with pytest.raises(RuntimeError):
@@ -87,6 +95,10 @@ def test_constructor_and_reset_validation():
         PushEnv(num_objects=(3, 1))
     with pytest.raises(ValueError, match="object_family"):
         PushEnv(object_family="toys")
+    with pytest.raises(ValueError, match="robot"):
+        PushEnv(robot=True)
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        PushEnv(max_episode_steps=0)
     e = PushEnv(image_size=16)
     with pytest.raises(ValueError, match="options.colour"):
         e.reset(options={"colour": 1})

@@ -167,9 +167,13 @@ class PushEnv(gym.Env):
                              f"{MAX_OBJECTS_PER_SCENE}, got {num_objects!r}")
         if object_family not in lib.FAMILIES:
             raise ValueError(f"object_family: must be one of {lib.FAMILIES}, got {object_family!r}")
-        if max_episode_steps is not None and max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps: must be >= 1 or None, got {max_episode_steps}")
-        if robot is not None and (not isinstance(robot, (int, np.integer)) or robot < 0):
+        if max_episode_steps is not None and (
+                isinstance(max_episode_steps, bool)
+                or not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1):
+            raise ValueError(f"max_episode_steps: must be an integer >= 1 or None, "
+                             f"got {max_episode_steps!r}")
+        if robot is not None and (isinstance(robot, bool) or not isinstance(robot, (int, np.integer))
+                                  or robot < 0):
             raise ValueError(f"robot: expected an integer >= 0 or None, got {robot!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: only 'rgb_array' is supported, got {render_mode!r}")
