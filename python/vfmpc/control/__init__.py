@@ -1,0 +1,34 @@
+"""Closed-loop control: visual MPC (paper Algorithm 1), pixel tracking and the baselines."""
+from vfmpc.control.baselines import DoNothing, MoveToGoal, OracleMPC, RandomPolicy, Servo, pixel_to_plane
+from vfmpc.control.controller import CEMController, CEMSchedule, Controller, PlanRecord
+from vfmpc.control.mpc import VisualMPC
+from vfmpc.control.tracking import (
+    DesignatedPoint,
+    FlowTracker,
+    OracleTracker,
+    PixelTracker,
+    ground_truth_pixels,
+    make_tracker,
+    rescale_pixels,
+)
+
+__all__ = [
+    "CEMController",
+    "CEMSchedule",
+    "Controller",
+    "DesignatedPoint",
+    "DoNothing",
+    "FlowTracker",
+    "MoveToGoal",
+    "OracleMPC",
+    "OracleTracker",
+    "PixelTracker",
+    "PlanRecord",
+    "RandomPolicy",
+    "Servo",
+    "VisualMPC",
+    "ground_truth_pixels",
+    "make_tracker",
+    "pixel_to_plane",
+    "rescale_pixels",
+]

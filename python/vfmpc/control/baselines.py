@@ -1,0 +1,149 @@
+"""The paper's baselines (section V-B) and two references.
+
+- ``RandomPolicy``: uniform actions in ``[-1, 1]^A``.
+- ``MoveToGoal``: servo the end effector to the goal pixel through the calibrated camera.
+- ``Servo``: move the end effector along the (calibrated) vector from the tracked designated
+  pixel to its goal, replanning every step with optical-flow tracking.
+- ``OracleMPC``: the visual-MPC CEM schedule with the true simulator (state cloned per sample)
+  as the model, scored by the true final pixel distance: the upper bound of planning with H=3.
+- ``DoNothing``: the "initial pixel position" row of Table I.
+
+As in the paper, the two servoing baselines use the first designated pixel only. Only these
+calibrated baselines use the camera model; visual MPC never does.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from vfmpc.control.controller import CEMController, CEMSchedule, Controller
+from vfmpc.control.tracking import DesignatedPoint, ground_truth_pixels
+
+__all__ = ["RandomPolicy", "MoveToGoal", "Servo", "OracleMPC", "DoNothing", "pixel_to_plane"]
+
+
+def pixel_to_plane(env: Any, pixels: np.ndarray, height: float, size: int | None = None) -> np.ndarray:
+    """Table-frame (x, y) of the points at height ``height`` (metres) whose camera rays pass
+    through ``pixels`` (row, col): the calibrated camera model, inverted."""
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    return np.asarray(env.pixel_to_table(pixels, size=size, height=float(height)), dtype=np.float64)
+
+
+def _displacement_action(env: Any, displacement: np.ndarray, action_dim: int) -> np.ndarray:
+    """The action that moves the pusher by ``displacement`` (metres), clipped to one step."""
+    action = np.zeros(action_dim, np.float32)
+    move = np.asarray(displacement, np.float64) / float(env.max_step)
+    norm = float(np.linalg.norm(move))
+    if norm > 1.0:
+        move /= norm
+    action[:2] = move
+    return action
+
+
+def _action_dim(env: Any) -> int:
+    return int(env.action_space.shape[0])
+
+
+class DoNothing(Controller):
+    """Zero actions: the designated pixel stays where it starts."""
+
+    name = "initial"
+
+    def _act(self, env: Any, obs: dict) -> np.ndarray:
+        return np.zeros(_action_dim(env), np.float32)
+
+
+class RandomPolicy(Controller):
+    """Actions drawn uniformly from ``[-1, 1]^A`` every step."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0):
+        super().__init__()
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+
+    def reset(self, env, obs, pixels, goals, tracker=None) -> None:
+        super().reset(env, obs, pixels, goals, tracker)
+        self._rng = np.random.default_rng(self.seed)
+
+    def _act(self, env: Any, obs: dict) -> np.ndarray:
+        return self._rng.uniform(-1.0, 1.0, _action_dim(env)).astype(np.float32)
+
+
+class MoveToGoal(Controller):
+    """Servo the end effector to where the camera sees the (first) goal pixel.
+
+    The target is the point at the pusher's own height that projects onto the goal pixel, so
+    the end effector's pixel reaches the goal pixel exactly.
+    """
+
+    name = "move_to_goal"
+
+    def reset(self, env, obs, pixels, goals, tracker=None) -> None:
+        super().reset(env, obs, pixels, goals, tracker)
+        height = float(np.asarray(obs["state"])[2])
+        self.target = pixel_to_plane(env, self.goals[:1], height)[0]
+
+    def _act(self, env: Any, obs: dict) -> np.ndarray:
+        return _displacement_action(env, self.target - np.asarray(env.pusher_xy), _action_dim(env))
+
+
+class Servo(Controller):
+    """Move the end effector along the calibrated vector from the tracked (first) designated
+    pixel to its goal, re-tracking with optical flow and replanning every step."""
+
+    name = "servo"
+    uses_tracker = True
+
+    def _act(self, env: Any, obs: dict) -> np.ndarray:
+        tic = time.perf_counter()
+        if self.t > 0:
+            self.pixels = self.tracker.update(self.tracker.capture(env, obs))
+        flow_s = time.perf_counter() - tic
+        ends = pixel_to_plane(env, np.vstack([self.pixels[:1], self.goals[:1]]), 0.0)
+        action = _displacement_action(env, ends[1] - ends[0], _action_dim(env))
+        self.timings.append({"flow_s": flow_s, "total_s": time.perf_counter() - tic})
+        return action
+
+
+class OracleMPC(CEMController):
+    """CEM with the true simulator as the model: every sample is rolled out from a clone of
+    the current physics state and scored by the true final distance of the designated
+    points to their goals (sum over points, negated)."""
+
+    name = "oracle_mpc"
+
+    def __init__(
+        self,
+        points: Sequence[DesignatedPoint],
+        action_dim: int = 2,
+        schedule: CEMSchedule | None = None,
+        seed: int = 0,
+    ):
+        super().__init__(action_dim, schedule, seed)
+        self.points = list(points)
+
+    def reset(self, env, obs, pixels, goals, tracker=None) -> None:
+        super().reset(env, obs, pixels, goals, tracker)
+        self.env = env
+        self.image_size = int(np.asarray(obs["image"]).shape[0])
+
+    def _score(self, actions: np.ndarray, iteration: int) -> tuple[np.ndarray, dict[str, Any]]:
+        env = self.env
+        tic = time.perf_counter()
+        saved = env.get_sim_state()
+        scores = np.empty(actions.shape[0])
+        try:
+            for m in range(actions.shape[0]):
+                env.set_sim_state(saved)
+                for h in range(actions.shape[1]):
+                    env.advance(actions[m, h])
+                final = ground_truth_pixels(env, self.points, self.image_size)
+                scores[m] = -float(np.linalg.norm(final - self.goals, axis=1).sum())
+        finally:
+            env.set_sim_state(saved)
+        self._timing["model_s"] += time.perf_counter() - tic
+        return scores, {}

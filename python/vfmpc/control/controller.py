@@ -1,0 +1,191 @@
+"""The controller interface shared by visual MPC and the baselines, and the CEM loop they
+share (visual MPC scores samples with the learned model, the oracle with the simulator)."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vfmpc.control.tracking import PixelTracker
+
+__all__ = ["Controller", "PlanRecord", "CEMSchedule", "CEMController"]
+
+
+@dataclass
+class PlanRecord:
+    """What a planning controller chose at one step (for GIFs and the report)."""
+
+    step: int
+    actions: np.ndarray  # float32 [H, A], the executed sequence's plan
+    score: float
+    pixels: np.ndarray  # float64 [P, 2], where the plan started the designated pixels
+    predicted_images: np.ndarray | None = None  # float32 [H, h, w, 3] in [0, 1]
+    probability: np.ndarray | None = None  # float32 [P, h, w], designated pixels after H steps
+
+
+class Controller:
+    """One closed-loop policy. ``reset`` starts an episode; ``act`` returns the next action.
+
+    ``pixels``/``goals`` are float64 ``[P, 2]`` (row, col) at the task resolution. Controllers
+    that follow the designated pixels (``uses_tracker``) get a ``PixelTracker`` in ``reset``.
+    ``timings`` collects one dict of seconds per planning step; ``plans`` one ``PlanRecord``.
+    """
+
+    name = "controller"
+    uses_tracker = False
+
+    def __init__(self) -> None:
+        self.timings: list[dict[str, float]] = []
+        self.plans: list[PlanRecord] = []
+        self.tracker: PixelTracker | None = None
+        self.pixels = np.zeros((0, 2))
+        self.goals = np.zeros((0, 2))
+        self.t = 0
+
+    def reset(
+        self,
+        env: Any,
+        obs: dict,
+        pixels: np.ndarray,
+        goals: np.ndarray,
+        tracker: PixelTracker | None = None,
+    ) -> None:
+        pixels = np.asarray(pixels, dtype=np.float64)
+        goals = np.asarray(goals, dtype=np.float64)
+        if pixels.ndim != 2 or pixels.shape[1] != 2 or pixels.shape != goals.shape:
+            raise ValueError(
+                f"pixels/goals: expected two float [P, 2] arrays, got {pixels.shape} and {goals.shape}"
+            )
+        if self.uses_tracker and tracker is None:
+            raise ValueError(f"tracker: the {self.name} controller needs a pixel tracker")
+        self.pixels = pixels.copy()
+        self.goals = goals.copy()
+        self.tracker = tracker
+        if tracker is not None:
+            tracker.reset(env, obs, pixels)
+        self.timings = []
+        self.plans = []
+        self.t = 0
+
+    def act(self, env: Any, obs: dict) -> np.ndarray:
+        action = np.asarray(self._act(env, obs), dtype=np.float32)
+        self.t += 1
+        return action
+
+    def _act(self, env: Any, obs: dict) -> np.ndarray:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release worker threads; the controller may be reset and used again afterwards."""
+
+
+@dataclass(frozen=True)
+class CEMSchedule:
+    """The paper's CEM schedule: J=4, M=40, K=10 for the first plan; J=1, M=20 warm-started
+    (the previous distribution shifted one step) when replanning; H=3 with tied actions."""
+
+    horizon: int = 3
+    first_iterations: int = 4
+    first_samples: int = 40
+    elites: int = 10
+    replan_iterations: int = 1
+    replan_samples: int = 20
+    tie_actions: bool = True
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "first_iterations", "first_samples", "elites", "replan_iterations", "replan_samples"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name}: expected a positive int, got {value!r}")
+        if self.elites > min(self.first_samples, self.replan_samples):
+            raise ValueError(
+                f"elites: {self.elites} exceeds the samples per iteration "
+                f"({self.first_samples} first, {self.replan_samples} replanning)"
+            )
+
+
+@dataclass
+class _Best:
+    score: float = -np.inf
+    actions: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+
+class CEMController(Controller):
+    """CEM over action sequences in ``[-1, 1]^A`` with the ``CEMSchedule``; subclasses score a
+    batch ``actions [M, H, A]`` in ``_score`` and return ``(scores [M], extra)``, where
+    ``extra`` may hold per-sample arrays used for the plan record of the best sample."""
+
+    def __init__(self, action_dim: int, schedule: CEMSchedule | None = None, seed: int = 0):
+        super().__init__()
+        from vfmpc import CEMPlanner
+
+        self.schedule = schedule or CEMSchedule()
+        self.action_dim = int(action_dim)
+        self.seed = int(seed)
+        s = self.schedule
+        self.planner = CEMPlanner(
+            action_dim=self.action_dim,
+            horizon=s.horizon,
+            low=[-1.0] * self.action_dim,
+            high=[1.0] * self.action_dim,
+            samples=s.first_samples,
+            elites=s.elites,
+            iterations=s.first_iterations,
+            tie_actions=s.tie_actions,
+            seed=self.seed,
+        )
+
+    def reset(self, env, obs, pixels, goals, tracker=None) -> None:
+        super().reset(env, obs, pixels, goals, tracker)
+        self.planner.reset()
+
+    # Subclass hooks -----------------------------------------------------------------------
+    def _begin_step(self, env: Any, obs: dict) -> None:
+        """Called before sampling at every step (e.g. to capture frames)."""
+
+    def _score(self, actions: np.ndarray, iteration: int) -> tuple[np.ndarray, dict[str, Any]]:
+        raise NotImplementedError
+
+    def _record(self, best: _Best) -> PlanRecord:
+        return PlanRecord(self.t, best.actions, best.score, self.pixels.copy())
+
+    # The loop ---------------------------------------------------------------------------
+    def _act(self, env: Any, obs: dict) -> np.ndarray:
+        s = self.schedule
+        start = time.perf_counter()
+        self._timing = {"model_s": 0.0, "scoring_s": 0.0, "cem_s": 0.0, "flow_s": 0.0, "flow_wait_s": 0.0}
+        first = self.t == 0 or not s.warm_start
+        iterations = s.first_iterations if first else s.replan_iterations
+        samples = s.first_samples if first else s.replan_samples
+        tic = time.perf_counter()
+        if self.t == 0 or not s.warm_start:
+            self.planner.reset()
+        else:
+            self.planner.shift()
+        self._timing["cem_s"] += time.perf_counter() - tic
+        self._begin_step(env, obs)
+        best = _Best()
+        for j in range(iterations):
+            tic = time.perf_counter()
+            actions = np.asarray(self.planner.ask(samples))
+            self._timing["cem_s"] += time.perf_counter() - tic
+            scores, extra = self._score(actions, j)
+            scores = np.asarray(scores, dtype=np.float64)
+            tic = time.perf_counter()
+            self.planner.tell(scores)
+            self._timing["cem_s"] += time.perf_counter() - tic
+            i = int(np.argmax(scores))
+            if scores[i] > best.score or best.actions is None:
+                best = _Best(float(scores[i]), actions[i].copy(), {k: v[i] for k, v in extra.items()})
+        # The plan record (GIF material) is bookkeeping, not part of the replan time.
+        self._timing["total_s"] = time.perf_counter() - start
+        self.plans.append(self._record(best))
+        self._timing["samples"] = float(samples)
+        self._timing["iterations"] = float(iterations)
+        self._timing["first"] = float(first)
+        self.timings.append(self._timing)
+        return best.actions[0]

@@ -1,0 +1,170 @@
+"""Visual MPC with a learned video prediction model (paper Algorithm 1).
+
+At every step the controller samples ``M`` action sequences from the CEM distribution, runs the
+video model once on the batch to get the CDNA flow of every sample, pushes a one-hot
+distribution at each designated pixel through that flow in Rust (``vfmpc.score_cdna``) and
+scores how much probability lands on the goal (``cost="logprob"``, the paper) or the expected
+distance to it (``cost="distance"``). After ``J`` rounds it executes the first action of the
+best sample. Between steps the designated pixels are tracked with optical flow; that runs on a
+worker thread while the model evaluates the first batch (the model's predictions depend on the
+images and actions, not on the pixels), as the paper overlapped flow on the CPU with the GPU.
+"""
+from __future__ import annotations
+
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, Sequence
+
+import numpy as np
+
+from vfmpc.control.controller import CEMController, CEMSchedule, PlanRecord, _Best
+
+__all__ = ["VisualMPC"]
+
+COSTS = ("logprob", "distance")
+
+
+class VisualMPC(CEMController):
+    """Visual MPC driven by ``predictor.predict_flows`` (see ``docs/ARCHITECTURE.md``).
+
+    Parameters
+    ----------
+    predictor: a ``VideoPredictor`` (or any object with ``predict_flows``, ``image_size``,
+        ``action_dim``).
+    cost: ``"logprob"`` (Σ_p log(P_p,H(g_p) + eps), the paper) or ``"distance"`` (expected
+        pixel distance to the goal, Ebert et al.).
+    goal_sigma: > 0 scores a Gaussian neighbourhood of the goal instead of its single pixel.
+    eps: floor inside the logarithm.
+    pixel_weights, step_weights: passed to ``score_cdna``.
+    schedule: ``CEMSchedule`` (paper defaults); the keyword arguments ``horizon``,
+        ``first_iterations``, ``first_samples``, ``elites``, ``replan_iterations``,
+        ``replan_samples``, ``tie_actions``, ``warm_start`` override single fields.
+    overlap_tracking: track on a worker thread while the model runs.
+    record: keep the best plan's predicted frames and pixel distribution for GIFs.
+    seed: CEM sampling seed.
+    """
+
+    name = "visual_mpc"
+    uses_tracker = True
+
+    def __init__(
+        self,
+        predictor: Any,
+        cost: str = "logprob",
+        goal_sigma: float = 0.0,
+        eps: float = 1e-12,
+        pixel_weights: Sequence[float] | None = None,
+        step_weights: Sequence[float] | None = None,
+        schedule: CEMSchedule | None = None,
+        overlap_tracking: bool = True,
+        record: bool = True,
+        seed: int = 0,
+        **schedule_overrides: Any,
+    ):
+        if cost not in COSTS:
+            raise ValueError(f"cost: expected one of {COSTS}, got {cost!r}")
+        if not np.isfinite(goal_sigma) or goal_sigma < 0:
+            raise ValueError(f"goal_sigma: expected a finite value >= 0, got {goal_sigma!r}")
+        if not hasattr(predictor, "predict_flows"):
+            raise TypeError("predictor: expected an object with predict_flows(images, states, actions)")
+        base = schedule or CEMSchedule()
+        if schedule_overrides:
+            unknown = set(schedule_overrides) - set(CEMSchedule.__dataclass_fields__)
+            if unknown:
+                raise TypeError(f"unexpected keyword argument(s): {', '.join(sorted(unknown))}")
+            base = CEMSchedule(**{**base.__dict__, **schedule_overrides})
+        super().__init__(int(predictor.action_dim), base, seed)
+        self.predictor = predictor
+        self.image_size = int(predictor.image_size)
+        self.cost = cost
+        self.goal_sigma = float(goal_sigma)
+        self.eps = float(eps)
+        self.pixel_weights = None if pixel_weights is None else np.asarray(pixel_weights, np.float64)
+        self.step_weights = None if step_weights is None else np.asarray(step_weights, np.float64)
+        self.overlap_tracking = bool(overlap_tracking)
+        self.record = bool(record)
+        self._pool: ThreadPoolExecutor | None = None
+        self._pending: Future | None = None
+
+    # -- episode ----------------------------------------------------------------------------
+    def reset(self, env, obs, pixels, goals, tracker=None) -> None:
+        super().reset(env, obs, pixels, goals, tracker)
+        image = np.asarray(obs["image"])
+        if image.shape[:2] != (self.image_size, self.image_size):
+            raise ValueError(
+                f"obs['image']: the predictor expects {self.image_size}x{self.image_size} frames, "
+                f"got {image.shape[:2]}"
+            )
+        # Before the first action there is one frame; repeating it reads as "nothing moved",
+        # which is what the model saw whenever the pusher had not moved yet.
+        self._images = [image.copy(), image.copy()]
+        self._states = [np.asarray(obs["state"], np.float32).copy()] * 2
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    # -- CEM hooks --------------------------------------------------------------------------
+    def _begin_step(self, env: Any, obs: dict) -> None:
+        if self.t > 0:
+            self._images = [self._images[1], np.asarray(obs["image"]).copy()]
+            self._states = [self._states[1], np.asarray(obs["state"], np.float32).copy()]
+            frame = self.tracker.capture(env, obs)
+            if self.overlap_tracking:
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vfmpc-track")
+                self._pending = self._pool.submit(self.tracker.update, frame)
+            else:
+                self._set_pixels(self.tracker.update(frame))
+                self._timing["flow_s"] += self.tracker.last_update_s
+        self._context_images = np.stack(self._images)
+        self._context_states = np.stack(self._states)
+
+    def _set_pixels(self, pixels: np.ndarray) -> None:
+        # The planner's distributions live on the image; a track that left it is clamped.
+        self.pixels = np.clip(np.asarray(pixels, np.float64), 0.0, self.image_size - 1.0)
+
+    def _score(self, actions: np.ndarray, iteration: int) -> tuple[np.ndarray, dict[str, Any]]:
+        from vfmpc import score_cdna
+
+        tic = time.perf_counter()
+        pred = self.predictor.predict_flows(self._context_images, self._context_states, actions)
+        self._timing["model_s"] += time.perf_counter() - tic
+        if self._pending is not None:
+            tic = time.perf_counter()
+            self._set_pixels(self._pending.result())
+            self._pending = None
+            self._timing["flow_wait_s"] += time.perf_counter() - tic
+            self._timing["flow_s"] += self.tracker.last_update_s
+        tic = time.perf_counter()
+        scores = score_cdna(
+            pred.kernels,
+            pred.masks,
+            self.pixels,
+            self.goals,
+            cost=self.cost,
+            eps=self.eps,
+            goal_sigma=self.goal_sigma,
+            pixel_weights=self.pixel_weights,
+            step_weights=self.step_weights,
+        )
+        self._timing["scoring_s"] += time.perf_counter() - tic
+        extra: dict[str, Any] = {}
+        if self.record:
+            extra = {"images": pred.images, "kernels": pred.kernels, "masks": pred.masks}
+        return scores, extra
+
+    def _record(self, best: _Best) -> PlanRecord:
+        record = PlanRecord(self.t, best.actions, best.score, self.pixels.copy())
+        if self.record and best.extra:
+            from vfmpc import propagate_cdna
+
+            record.predicted_images = np.asarray(best.extra["images"], np.float32).copy()
+            maps = propagate_cdna(
+                np.ascontiguousarray(best.extra["kernels"][None]),
+                np.ascontiguousarray(best.extra["masks"][None]),
+                self.pixels,
+            )
+            record.probability = np.asarray(maps[0], np.float32)
+        return record

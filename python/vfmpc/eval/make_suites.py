@@ -1,0 +1,250 @@
+"""Generate the built-in task suites (``python -m vfmpc.eval.make_suites``); the JSON files in
+``vfmpc/eval/tasks/`` are its committed output, so the suites never change under a user.
+
+``default`` — 10 pushing tasks as in the paper's Table I: one novel object (family "novel":
+elongated boxes and T shapes; capsules are left out because a capsule rolls when pushed, and a
+point fixed to a rolling body turns away from the camera), a novel distractor elsewhere in the
+bin, one designated pixel at the object's top centre and a goal 4–6 px away at 64×64. Every
+task is a push the pusher can make: it starts 5–8 cm behind the object's centre relative to
+the goal direction (within ±40°), clear of the object, and the designated pixel is not hidden
+by the pusher rod at the start. Each task uses another camera (robot id 0–9).
+
+``rotate`` — 10 tasks with two designated pixels at the two ends of an elongated novel object
+and world-space goals that turn the object 25–40° about its centre; the pusher starts 4–6 cm
+from the long side near the end that has to move, on the side the rotation pushes away from.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vfmpc.eval.tasks import TASKS_DIR, parse_tasks
+
+IMAGE_SIZE = 64
+STEPS = 15
+SUITE_SEEDS = {"default": 2017, "rotate": 5017}
+_CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
+
+
+def _footprint_gap(point: np.ndarray, pos: np.ndarray, yaw: float, half: tuple[float, float]) -> float:
+    """Distance from ``point`` to an object's (yawed) footprint box."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = point - pos
+    local = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+    outside = np.maximum(np.abs(local) - np.asarray(half), 0.0)
+    return float(np.linalg.norm(outside))
+
+
+def _object_dict(sampled: Any, pos: np.ndarray, yaw: float) -> dict[str, Any]:
+    return {
+        "shape": sampled.shape,
+        "size": [round(float(v), 4) for v in sampled.size],
+        "pos": [round(float(v), 4) for v in pos],
+        "yaw": round(float(yaw), 4),
+        "rgba": [round(float(v), 3) for v in sampled.rgba],
+        "mass": round(float(sampled.mass), 3),
+        "friction": round(float(sampled.friction), 3),
+    }
+
+
+def _sample_target(rng: np.random.Generator, elongated: bool) -> Any:
+    from vfmpc.sim import objects as lib
+
+    while True:
+        sampled = lib.sample_object(rng, "novel")
+        if sampled.shape == "capsule":
+            continue
+        if elongated and sampled.shape != "box":
+            continue
+        return sampled
+
+
+def _distractor(rng: np.random.Generator, avoid: list[tuple[np.ndarray, float]]) -> tuple[Any, np.ndarray, float] | None:
+    from vfmpc.sim import objects as lib
+    from vfmpc.sim.scene import BIN_HALF
+
+    sampled = _sample_target(rng, elongated=False)
+    radius = lib.footprint_radius(sampled.shape, sampled.size)
+    for _ in range(200):
+        lim = BIN_HALF - radius - 0.01
+        pos = rng.uniform(-lim, lim, 2)
+        if all(np.linalg.norm(pos - p) > radius + r + 0.04 for p, r in avoid):
+            return sampled, pos, float(rng.uniform(-math.pi, math.pi))
+    return None
+
+
+def _visible(env: Any, obj: int, pixel: np.ndarray, size: int = 256) -> bool:
+    """The object is what the camera sees at (and right around) the designated pixel."""
+    seg = env.render_segmentation(size)
+    centre = (pixel + 0.5) * (size / IMAGE_SIZE) - 0.5
+    r, c = np.round(centre).astype(int)
+    window = seg[max(r - 3, 0) : r + 4, max(c - 3, 0) : c + 4]
+    return window.size > 0 and bool(np.all(window == obj))
+
+
+def _pixel_offset_along(env: Any, point: np.ndarray, direction: np.ndarray, pixels: float) -> tuple[float, np.ndarray]:
+    """World distance along ``direction`` (table plane) that moves ``point``'s pixel by
+    ``pixels``, and the resulting pixel offset."""
+    start = env.project(point[None])[0]
+    lo, hi = 0.0, 0.2
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        moved = env.project((point + mid * np.append(direction, 0.0))[None])[0]
+        if np.linalg.norm(moved - start) < pixels:
+            lo = mid
+        else:
+            hi = mid
+    moved = env.project((point + hi * np.append(direction, 0.0))[None])[0]
+    return hi, moved - start
+
+
+def _place(env: Any, rng: np.random.Generator, index: int, target: Any, pos: np.ndarray, yaw: float,
+           half: tuple[float, float], pusher: np.ndarray) -> dict[str, Any] | None:
+    """The scene of a candidate task (target, a distractor, the pusher), with ``env`` reset
+    to it; None when the pusher is out of range or touches the target."""
+    from vfmpc.sim import objects as lib
+    from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
+
+    if np.any(np.abs(pusher) > PUSHER_LIMIT):
+        return None
+    if _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + _CLEARANCE:
+        return None
+    objects = [_object_dict(target, pos, yaw)]
+    extra = _distractor(rng, [(pos, lib.footprint_radius(target.shape, target.size) + 0.06), (pusher, 0.03)])
+    if extra is not None:
+        objects.append(_object_dict(*extra))
+    scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
+    env.reset(seed=index, options={"scene": scene})
+    return scene
+
+
+def _push_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
+    from vfmpc.sim import objects as lib
+
+    while True:
+        target = _sample_target(rng, elongated=False)
+        pos = rng.uniform(-0.06, 0.06, 2)
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        half = lib.footprint_half_extents(target.shape, target.size)
+        goal_angle = float(rng.uniform(-math.pi, math.pi))
+        direction = np.array([math.cos(goal_angle), math.sin(goal_angle)])
+        behind_angle = goal_angle + math.radians(rng.uniform(-40.0, 40.0))
+        behind = 0.05 + 0.03 * rng.random()
+        pusher = pos - behind * np.array([math.cos(behind_angle), math.sin(behind_angle)])
+        scene = _place(env, rng, index, target, pos, yaw, half, pusher)
+        if scene is None:
+            continue
+        point = env.body_point(0, [0.0, 0.0])
+        start = env.project(point[None])[0]
+        if not _visible(env, 0, start):
+            continue
+        distance_px = float(rng.uniform(4.0, 6.0))
+        _, offset = _pixel_offset_along(env, point, direction, distance_px)
+        goal = start + offset
+        if np.any(goal < 2) or np.any(goal > IMAGE_SIZE - 3):
+            continue
+        return {
+            "name": f"push{index:02d}",
+            "seed": index,
+            "robot": scene["robot"],
+            "steps": STEPS,
+            "pusher": scene["pusher"],
+            "objects": scene["objects"],
+            "designated": [{"object": 0, "local": [0.0, 0.0]}],
+            "goals": [{"offset_px": [round(float(v), 3) for v in offset]}],
+        }
+
+
+def _rotate_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
+    from vfmpc.sim import objects as lib
+
+    while True:
+        target = _sample_target(rng, elongated=True)
+        pos = rng.uniform(-0.05, 0.05, 2)
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        hx, hy = lib.footprint_half_extents(target.shape, target.size)
+        end = 0.7 * hx
+        turn = math.radians(rng.uniform(25.0, 40.0)) * (1 if rng.random() < 0.5 else -1)
+        axis = np.array([math.cos(yaw), math.sin(yaw)])
+        normal = np.array([-math.sin(yaw), math.cos(yaw)])
+        # Turning by +turn moves the +x end along +normal; push that end from the other side.
+        side = 1.0 if turn > 0 else -1.0
+        along = hx * rng.uniform(0.55, 0.9)
+        gap = hy + rng.uniform(0.04, 0.06)
+        pusher = pos + along * axis - side * gap * normal
+        scene = _place(env, rng, index, target, pos, yaw, (hx, hy), pusher)
+        if scene is None:
+            continue
+        locals_ = [[end, 0.0], [-end, 0.0]]
+        starts = [env.project(env.body_point(0, p)[None])[0] for p in locals_]
+        if not all(_visible(env, 0, s) for s in starts):
+            continue
+        c, s = math.cos(yaw + turn), math.sin(yaw + turn)
+        goals = []
+        for lx, _ in locals_:
+            world = pos + lx * np.array([c, s])
+            goals.append({"world": [round(float(v), 4) for v in world]})
+        pixel_goals = [env.project(np.append(g["world"], env.body_point(0, p)[2])[None])[0] for g, p in zip(goals, locals_)]
+        if any(np.any(g < 2) or np.any(g > IMAGE_SIZE - 3) for g in pixel_goals):
+            continue
+        return {
+            "name": f"rot{index:02d}{'ccw' if turn > 0 else 'cw'}",
+            "seed": index,
+            "robot": scene["robot"],
+            "steps": STEPS,
+            "pusher": scene["pusher"],
+            "objects": scene["objects"],
+            "designated": [{"object": 0, "local": [round(float(v), 4) for v in p]} for p in locals_],
+            "goals": goals,
+        }
+
+
+DESCRIPTIONS = {
+    "default": "10 pushes of novel objects, designated pixel 4-6 px from its goal at 64x64, "
+    "pusher 5-8 cm behind the object w.r.t. the goal direction (within 40 deg); "
+    "generated by python -m vfmpc.eval.make_suites",
+    "rotate": "10 two-pixel tasks turning an elongated novel object 25-40 deg about its centre; "
+    "generated by python -m vfmpc.eval.make_suites",
+}
+
+
+def make_suite(name: str, count: int = 10) -> dict[str, Any]:
+    from vfmpc.sim import PushEnv
+
+    rng = np.random.default_rng(SUITE_SEEDS[name])
+    env = PushEnv(image_size=IMAGE_SIZE)
+    try:
+        build = _push_task if name == "default" else _rotate_task
+        tasks = [build(env, rng, i) for i in range(count)]
+    finally:
+        env.close()
+    suite = {"image_size": IMAGE_SIZE, "description": DESCRIPTIONS[name], "tasks": tasks}
+    parse_tasks(suite, f"{name}.json")  # what we write must load
+    return suite
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default=str(TASKS_DIR), help="folder for default.json and rotate.json")
+    parser.add_argument("--suites", default="default,rotate")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in args.suites.split(","):
+        suite = make_suite(name)
+        path = out / f"{name}.json"
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(suite, indent=1) + "\n")
+        os.replace(tmp, path)
+        print(f"{path}: {len(suite['tasks'])} tasks")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

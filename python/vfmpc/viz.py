@@ -1,0 +1,153 @@
+"""Pictures of episodes: GIFs with designated/goal markers, the chosen plan's predicted frames
+and the designated-pixel probability heatmap, and contact sheets.
+
+Marker colours: red = designated pixel (ground truth), green = its goal, yellow ring = the
+optical-flow track. Pixels are (row, col) at the task resolution, centres on integers.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+__all__ = ["draw_markers", "heatmap", "episode_frames", "write_episode_gif", "contact_sheet", "write_gif"]
+
+RED = (230, 30, 30)
+GREEN = (40, 210, 60)
+YELLOW = (250, 220, 40)
+_SUBPIXEL_BITS = 4  # cv2 drawing with fractional coordinates
+
+
+def _upscale(image: np.ndarray, size: int) -> np.ndarray:
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        image = np.clip(np.asarray(image, np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if image.shape[0] == size:
+        return image.copy()
+    return cv2.resize(image, (size, size), interpolation=cv2.INTER_NEAREST)
+
+
+def _to_panel(pixels: np.ndarray, image_size: int, panel: int) -> np.ndarray:
+    return (np.asarray(pixels, np.float64) + 0.5) * (panel / image_size) - 0.5
+
+
+def draw_markers(
+    image: np.ndarray,
+    image_size: int,
+    truth: np.ndarray | None = None,
+    goals: np.ndarray | None = None,
+    tracked: np.ndarray | None = None,
+) -> np.ndarray:
+    """Markers on a (possibly upscaled) RGB frame; pixels are given at ``image_size``."""
+    out = np.ascontiguousarray(image.copy())
+    panel = out.shape[0]
+    radius = max(2, panel // 48)
+    scale = 1 << _SUBPIXEL_BITS
+
+    def point(p: np.ndarray) -> tuple[int, int]:
+        row, col = _to_panel(p, image_size, panel)
+        return int(round(col * scale)), int(round(row * scale))
+
+    if goals is not None:
+        for g in np.asarray(goals).reshape(-1, 2):
+            c = point(g)
+            cv2.drawMarker(out, (c[0] // scale, c[1] // scale), GREEN, cv2.MARKER_CROSS, 3 * radius, 2)
+            cv2.circle(out, c, radius * scale, GREEN, 1, cv2.LINE_AA, _SUBPIXEL_BITS)
+    if tracked is not None:
+        for p in np.asarray(tracked).reshape(-1, 2):
+            cv2.circle(out, point(p), int(1.8 * radius * scale), YELLOW, 1, cv2.LINE_AA, _SUBPIXEL_BITS)
+    if truth is not None:
+        for p in np.asarray(truth).reshape(-1, 2):
+            cv2.circle(out, point(p), radius * scale, RED, -1, cv2.LINE_AA, _SUBPIXEL_BITS)
+    return out
+
+
+def heatmap(probability: np.ndarray, size: int, background: np.ndarray | None = None) -> np.ndarray:
+    """A ``[P, h, w]`` (or ``[h, w]``) probability map as an RGB panel (inferno colours,
+    scaled to its maximum), blended over ``background`` when given."""
+    prob = np.asarray(probability, np.float64)
+    if prob.ndim == 3:
+        prob = prob.sum(axis=0)
+    peak = float(prob.max())
+    norm = prob / peak if peak > 0 else prob
+    grey = np.clip(np.sqrt(norm) * 255.0, 0, 255).astype(np.uint8)  # sqrt: the tails stay visible
+    colours = cv2.cvtColor(cv2.applyColorMap(grey, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+    colours = _upscale(colours, size)
+    if background is None:
+        return colours
+    back = _upscale(background, size).astype(np.float32)
+    alpha = cv2.resize(np.sqrt(norm).astype(np.float32), (size, size), interpolation=cv2.INTER_NEAREST)
+    alpha = (0.15 + 0.85 * alpha)[..., None]
+    return np.clip(alpha * colours + (1 - alpha) * back * 0.6, 0, 255).astype(np.uint8)
+
+
+def _label(panel: np.ndarray, text: str) -> np.ndarray:
+    bar = np.full((16, panel.shape[1], 3), 24, np.uint8)
+    cv2.putText(bar, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (235, 235, 235), 1, cv2.LINE_AA)
+    return np.vstack([bar, panel])
+
+
+def episode_frames(trace: Any, image_size: int, goals: np.ndarray | None = None, panel: int = 128) -> list[np.ndarray]:
+    """The GIF frames of an ``EpisodeTrace``: camera with markers, and for planning methods
+    the chosen plan's predicted frames and the heatmap of where the plan sends the pixels."""
+    plans = {p.step: p for p in getattr(trace, "plans", [])}
+    horizon = max((len(p.predicted_images) for p in plans.values() if p.predicted_images is not None), default=0)
+    has_heat = any(p.probability is not None for p in plans.values())
+    frames = []
+    for t, frame in enumerate(trace.frames):
+        camera = draw_markers(_upscale(frame, panel), image_size, trace.truth[t], goals, trace.tracked[t])
+        panels = [_label(camera, f"t={t}")]
+        plan = plans.get(t)
+        for h in range(horizon):
+            if plan is not None and plan.predicted_images is not None:
+                image = draw_markers(_upscale(plan.predicted_images[h], panel), image_size, goals=goals)
+            else:
+                image = np.zeros((panel, panel, 3), np.uint8)
+            panels.append(_label(image, f"pred t+{h + 1}"))
+        if has_heat:
+            if plan is not None and plan.probability is not None:
+                back = plan.predicted_images[-1] if plan.predicted_images is not None else frame
+                image = draw_markers(heatmap(plan.probability, panel, back), image_size, goals=goals)
+            else:
+                image = np.zeros((panel, panel, 3), np.uint8)
+            panels.append(_label(image, "P(pixel) at t+H"))
+        frames.append(np.hstack(panels))
+    return frames
+
+
+def write_gif(path: str | Path, frames: Sequence[np.ndarray], fps: float = 4.0) -> None:
+    """Write frames as a looping GIF, atomically (temporary name, then rename)."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.gif")
+    imageio.mimsave(tmp, [np.asarray(f, np.uint8) for f in frames], duration=1.0 / fps, loop=0)
+    os.replace(tmp, path)
+
+
+def write_episode_gif(path: str | Path, trace: Any, image_size: int, title: str = "", goals: np.ndarray | None = None, fps: float = 4.0) -> None:
+    goals = goals if goals is not None else getattr(trace, "goals", None)
+    frames = episode_frames(trace, image_size, goals)
+    if title:
+        frames = [_label(f, title) for f in frames]
+    write_gif(path, frames, fps)
+
+
+def contact_sheet(images: Sequence[np.ndarray], columns: int, labels: Sequence[str] | None = None, panel: int = 128) -> np.ndarray:
+    """A grid of RGB images (each upscaled to ``panel``), optionally labelled."""
+    if not images:
+        raise ValueError("images: need at least one image")
+    tiles = [_upscale(im, panel) for im in images]
+    if labels is not None:
+        tiles = [_label(t, s) for t, s in zip(tiles, labels)]
+    rows = []
+    blank = np.zeros_like(tiles[0])
+    for start in range(0, len(tiles), columns):
+        row = tiles[start : start + columns]
+        row += [blank] * (columns - len(row))
+        rows.append(np.hstack(row))
+    return np.vstack(rows)

@@ -1,0 +1,189 @@
+"""Visual MPC in a synthetic world whose "video model" is a known flow: every action moves
+every pixel by ``GAIN * action`` pixels per step (a bilinear shift kernel on mask channel 1).
+CEM + the Rust scoring must find the action that lands the designated pixel on its goal, with
+either cost, and the controller must close the loop on a world that moves the same way."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from vfmpc import propagate_cdna
+from vfmpc.control import CEMSchedule, VisualMPC
+
+SIZE = 32
+GAIN = 1.5  # pixels per step at |action| = 1 (kernel radius 2 covers it)
+KERNEL = 5
+
+
+def shift_kernel(shift_rc: np.ndarray) -> np.ndarray:
+    """A k x k kernel that moves image content by (drow, dcol) (bilinear for fractions).
+
+    The operator is P'(y, x) = sum_ij K(i, j) P(y + i - r, x + j - r): weight at (i, j) moves
+    content by (r - i, r - j)."""
+    r = KERNEL // 2
+    kernel = np.zeros((KERNEL, KERNEL), np.float32)
+    i, j = r - shift_rc[0], r - shift_rc[1]
+    i0, j0 = int(np.floor(i)), int(np.floor(j))
+    fi, fj = i - i0, j - j0
+    for di, wi in ((0, 1 - fi), (1, fi)):
+        for dj, wj in ((0, 1 - fj), (1, fj)):
+            if wi * wj > 0:
+                kernel[i0 + di, j0 + dj] += wi * wj
+    return kernel
+
+
+@dataclass
+class Prediction:
+    kernels: np.ndarray
+    masks: np.ndarray
+    images: np.ndarray
+    states: np.ndarray
+
+
+class ShiftPredictor:
+    """A stand-in for the video model: action a moves every pixel by GAIN * (a_row, a_col).
+
+    The action's two components are (row, col) image motion, as if the camera looked
+    straight down with the action axes on the image axes."""
+
+    image_size = SIZE
+    action_dim = 2
+    state_dim = 3
+
+    def __init__(self) -> None:
+        self.calls: list[int] = []
+
+    def predict_flows(self, context_images, context_states, actions) -> Prediction:
+        assert context_images.shape == (2, SIZE, SIZE, 3) and context_images.dtype == np.uint8
+        assert context_states.shape == (2, 3)
+        m, h, _ = actions.shape
+        self.calls.append(m)
+        kernels = np.zeros((m, h, 1, KERNEL, KERNEL), np.float32)
+        for s in range(m):
+            for t in range(h):
+                kernels[s, t, 0] = shift_kernel(GAIN * actions[s, t])
+        masks = np.zeros((m, h, 2, SIZE, SIZE), np.float32)
+        masks[:, :, 1] = 1.0
+        images = np.zeros((m, h, SIZE, SIZE, 3), np.float32)
+        states = np.zeros((m, h, 3), np.float32)
+        return Prediction(kernels, masks, images, states)
+
+
+class WorldTracker:
+    """Reports the synthetic world's true pixel (the world is the tracker's ground truth)."""
+
+    def __init__(self, world: "ShiftWorld") -> None:
+        self.world = world
+        self.pixels = np.zeros((1, 2))
+        self.last_update_s = 0.0
+
+    def reset(self, env, obs, pixels) -> None:
+        self.pixels = np.asarray(pixels, np.float64).copy()
+
+    def capture(self, env, obs):
+        return self.world.pixel.copy()
+
+    def update(self, frame):
+        self.pixels = np.asarray(frame, np.float64)[None]
+        return self.pixels.copy()
+
+
+class ShiftWorld:
+    """The true world: the designated pixel moves by GAIN * action each step."""
+
+    def __init__(self, pixel) -> None:
+        self.pixel = np.asarray(pixel, np.float64)
+
+    def observe(self) -> dict:
+        image = np.zeros((SIZE, SIZE, 3), np.uint8)
+        r, c = np.clip(np.round(self.pixel).astype(int), 0, SIZE - 1)
+        image[r, c] = 255
+        return {"image": image, "state": np.zeros(3, np.float32)}
+
+    def step(self, action) -> dict:
+        self.pixel = self.pixel + GAIN * np.asarray(action, np.float64)
+        return self.observe()
+
+
+def predicted_endpoint(pixel, actions) -> np.ndarray:
+    return np.asarray(pixel) + GAIN * np.asarray(actions, np.float64).sum(axis=0)
+
+
+def test_shift_kernel_moves_a_pixel_through_the_rust_operator():
+    kernels = np.stack([shift_kernel(np.array([1.0, -2.0]))] * 2)[None, :, None]
+    masks = np.zeros((1, 2, 2, SIZE, SIZE), np.float32)
+    masks[:, :, 1] = 1
+    maps = propagate_cdna(np.ascontiguousarray(kernels), masks, np.array([[10.0, 12.0]]))
+    assert maps.shape == (1, 1, SIZE, SIZE)
+    assert maps[0, 0, 12, 8] == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("cost,goal_sigma", [("logprob", 0.0), ("logprob", 1.0), ("distance", 0.0)])
+@pytest.mark.parametrize("offset", [(3.0, 2.0), (-4.0, 1.0), (1.0, -3.0)])
+def test_first_plan_lands_the_pixel_on_the_goal(cost, goal_sigma, offset):
+    start = np.array([[16.0, 16.0]])
+    goal = start + np.array([offset])
+    predictor = ShiftPredictor()
+    world = ShiftWorld(start[0])
+    mpc = VisualMPC(predictor, cost=cost, goal_sigma=goal_sigma, seed=3)
+    mpc.reset(None, world.observe(), start, goal, WorldTracker(world))
+    action = mpc.act(None, world.observe())
+    plan = mpc.plans[0]
+    # The paper's first plan: J=4 rounds of M=40 samples, one model call per round.
+    assert predictor.calls == [40, 40, 40, 40]
+    assert np.allclose(plan.actions, plan.actions[0])  # tied actions
+    assert np.array_equal(action, plan.actions[0])
+    landed = predicted_endpoint(start[0], plan.actions)
+    assert np.linalg.norm(landed - goal[0]) < 0.6, (landed, goal)
+    # The recorded distribution of the chosen plan sits on the predicted landing point.
+    prob = plan.probability[0]
+    assert prob.sum() == pytest.approx(1.0, abs=1e-4)
+    peak = np.unravel_index(np.argmax(prob), prob.shape)
+    assert np.linalg.norm(np.asarray(peak) - landed) < 1.0
+
+
+@pytest.mark.parametrize("cost", ["logprob", "distance"])
+def test_closed_loop_reaches_the_goal_and_replans_with_the_paper_schedule(cost):
+    start = np.array([[12.0, 20.0]])
+    goal = np.array([[17.5, 15.0]])
+    predictor = ShiftPredictor()
+    world = ShiftWorld(start[0])
+    mpc = VisualMPC(predictor, cost=cost, goal_sigma=0.5 if cost == "logprob" else 0.0, seed=11)
+    obs = world.observe()
+    mpc.reset(None, obs, start, goal, WorldTracker(world))
+    for _ in range(8):
+        obs = world.step(mpc.act(None, obs))
+    assert np.linalg.norm(world.pixel - goal[0]) < 0.6
+    # Replanning: J=1 round of M=20, warm-started.
+    assert predictor.calls[:4] == [40] * 4 and predictor.calls[4:] == [20] * 7
+    first, replan = mpc.timings[0], mpc.timings[1]
+    assert first["first"] == 1.0 and replan["first"] == 0.0
+    for key in ("model_s", "scoring_s", "cem_s", "flow_s", "total_s"):
+        assert replan[key] >= 0.0
+    assert replan["total_s"] >= replan["model_s"] + replan["scoring_s"]
+
+
+def test_settings_are_overridable_and_validated():
+    predictor = ShiftPredictor()
+    mpc = VisualMPC(predictor, horizon=2, first_samples=30, first_iterations=2, replan_samples=12, elites=6)
+    assert mpc.schedule == CEMSchedule(horizon=2, first_samples=30, first_iterations=2, replan_samples=12, elites=6)
+    world = ShiftWorld([16.0, 16.0])
+    mpc.reset(None, world.observe(), np.array([[16.0, 16.0]]), np.array([[18.0, 16.0]]), WorldTracker(world))
+    obs = world.step(mpc.act(None, world.observe()))
+    mpc.act(None, obs)
+    assert predictor.calls == [30, 30, 12]
+    assert mpc.plans[0].actions.shape == (2, 2)
+    with pytest.raises(ValueError, match="cost"):
+        VisualMPC(predictor, cost="hinge")
+    with pytest.raises(ValueError, match="goal_sigma"):
+        VisualMPC(predictor, goal_sigma=-1.0)
+    with pytest.raises(TypeError, match="horizn"):
+        VisualMPC(predictor, horizn=3)
+    with pytest.raises(ValueError, match="elites"):
+        VisualMPC(predictor, elites=30)
+    with pytest.raises(ValueError, match="tracker"):
+        VisualMPC(predictor).reset(None, world.observe(), np.zeros((1, 2)), np.zeros((1, 2)), None)
+    with pytest.raises(ValueError, match="pixels/goals"):
+        VisualMPC(predictor).reset(None, world.observe(), np.zeros((1, 2)), np.zeros((2, 2)), WorldTracker(world))
