@@ -43,9 +43,10 @@ class PushDataset(Dataset):
     ``states``     float32 [L, S]          pusher (x, y, z) per frame
     =============  ======================  =========================================
 
-    Windows start every ``stride`` frames. Files are opened lazily, once per process (so the
-    dataset works with ``DataLoader(num_workers>0)``); ``in_memory=True`` reads every image
-    up front instead. The split is by shard (see :func:`split_shards`). An unreadable or
+    Windows start every ``stride`` frames. Actions and states (small) are read at
+    construction; images are read lazily, each file opened once per process (so the dataset
+    works with ``DataLoader(num_workers>0)``), or all up front with ``in_memory=True``
+    (about 12 KB per 64x64 frame). The split is by shard (see :func:`split_shards`). An unreadable or
     inconsistent shard raises ``ShardError`` (a ``ValueError``) naming the file; nothing is
     skipped silently.
     """
@@ -87,6 +88,12 @@ class PushDataset(Dataset):
         self._index = np.asarray(index, dtype=np.int64).reshape(-1, 3)
         self._files: dict[int, Any] = {}
         self._pid: int | None = None
+        # actions and states are small: read once (this also checks they are readable)
+        self._actions = [self._read(i, "actions", slice(None)).astype(np.float32)
+                         for i in range(len(self.paths))]
+        self._states = [self._read(i, "states", slice(None)).astype(np.float32)
+                        for i in range(len(self.paths))]
+        self.close()
         self._images: list[np.ndarray] | None = None
         if in_memory:
             self._images = [self._read(i, "images", slice(None)) for i in range(len(self.paths))]
@@ -127,11 +134,13 @@ class PushDataset(Dataset):
             frames = self._images[shard_id][episode, window]
         else:
             frames = self._read(shard_id, "images", (episode, window))
-        actions = self._read(shard_id, "actions", (episode, slice(start, start + self.seq_len - 1)))
-        states = self._read(shard_id, "states", (episode, window))
-        images = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
-        return {"images": images, "actions": torch.from_numpy(actions.astype(np.float32)),
-                "states": torch.from_numpy(states.astype(np.float32))}
+        actions = self._actions[shard_id][episode, start:start + self.seq_len - 1]
+        states = self._states[shard_id][episode, window]
+        # numpy, not torch: small per-item ops in torch pay thread-pool overhead in loaders
+        images = np.multiply(frames.transpose(0, 3, 1, 2), np.float32(1.0 / 255.0),
+                             dtype=np.float32)
+        return {"images": torch.from_numpy(images), "actions": torch.from_numpy(actions.copy()),
+                "states": torch.from_numpy(states.copy())}
 
     def close(self) -> None:
         for f in self._files.values():
