@@ -6,6 +6,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+import itertools  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from importlib import resources  # noqa: E402
 from typing import Any  # noqa: E402
@@ -31,6 +32,7 @@ PUSHER_DAMPING = 2.0 * np.sqrt(PUSHER_KP * 0.5)   # critically damped for the 0.
 NUM_ROBOTS = 10             # robot ids drawn by reset when none is given
 SETTLE_STEPS = 10           # physics steps after reset so objects rest on the table
 OUT_OF_BIN_MARGIN = 0.04    # an object further than this outside the bin has left the table
+_EPISODE_TOKENS = itertools.count(1)  # unique per episode across all envs in the process
 _PARK_Z = -2.0              # unused slots float (gravity-compensated) under the table
 _SLOT_GEOMS = ("box_a", "box_b", "cylinder", "capsule")
 _GEOM_TYPES = {"box_a": "box", "box_b": "box", "cylinder": "cylinder", "capsule": "capsule"}
@@ -317,7 +319,7 @@ class PushEnv(gym.Env):
         m, d = self.model, self.data
         self.scene = scene
         self.robot = scene.robot
-        self._episode += 1
+        self._episode = next(_EPISODE_TOKENS)
         self._steps = 0
         self._camera = cam.robot_camera_pose(scene.robot)
         m.cam_pos[self._cam_id] = self._camera.pos
