@@ -121,10 +121,14 @@ def _check_rgb(image: np.ndarray) -> np.ndarray:
 
 def _sample(field: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Bilinear samples of a ``[h, w, c]`` field at fractional (x, y) points ``[N, 2]``."""
-    xy = points.astype(np.float32).reshape(-1, 1, 2)
+    n = len(points)
+    width = 256  # remap maps must stay below 32767 rows: sample in rows of 256
+    padded = np.zeros((-(-n // width) * width, 2), np.float32)
+    padded[:n] = points
+    xy = padded.reshape(-1, width, 2)
     out = cv2.remap(field, xy[..., 0], xy[..., 1], interpolation=cv2.INTER_LINEAR,
                     borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(len(points), -1)
+    return out.reshape(len(padded), -1)[:n]
 
 
 def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -136,6 +140,18 @@ def _compose(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
     """2x3 transform of ``outer(inner(x))``."""
     a = np.vstack([outer, [0.0, 0.0, 1.0]]) @ np.vstack([inner, [0.0, 0.0, 1.0]])
     return a[:2]
+
+
+def _procrustes(source: np.ndarray, target: np.ndarray, rotate: bool) -> np.ndarray:
+    """Least-squares rigid transform (2x3) taking ``source`` to ``target`` points."""
+    cs, ct = source.mean(0), target.mean(0)
+    if rotate:
+        h = (source - cs).T @ (target - ct)
+        angle = np.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
+    else:
+        angle = 0.0
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    return np.hstack([rot, (ct - rot @ cs)[:, None]])
 
 
 _IDENTITY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -150,6 +166,8 @@ class _Support:
     anchor: np.ndarray  # [2] (x, y) of the designated point in the first frame
     transform: np.ndarray  # 2x3 first frame -> latest frame
     segmented: bool  # a colour segment (True) or a plain window (False)
+    seed: np.ndarray  # [3] Lab colour of the segment
+    ring: np.ndarray  # [R, 2] (x, y) just outside the segment: must not have its colour
 
 
 class FlowTracker:
@@ -209,6 +227,7 @@ class FlowTracker:
         self.gate = float(gate)
         self.preset = preset
         self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
+        self._rng = np.random.default_rng(0)
         self.pixels = np.zeros((0, 2))
         self.last_update_s = 0.0
         self.used_direct: list[bool] = []
@@ -238,6 +257,7 @@ class FlowTracker:
             raise ValueError(f"pixels: expected finite float [P, 2], got shape {pixels.shape}")
         gray, lab = self._prepare(frame)
         self.pixels = pixels.copy()
+        self._rng = np.random.default_rng(0)  # RANSAC draws: the same frames give the same track
         self._first, self._first_lab = gray, lab
         self._prev = gray
         anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
@@ -264,9 +284,17 @@ class FlowTracker:
             window = max(1.0, 1.5 * self.scale)
             mask = (np.abs(xs - anchor[0]) <= window) & (np.abs(ys - anchor[1]) <= window)
         points = np.column_stack([xs[mask], ys[mask]]).astype(np.float32)
-        if len(points) > 600:  # a regular subsample is as good for the fit and cheaper
-            points = points[:: int(np.ceil(len(points) / 600))]
-        return _Support(points, _sample(lab, points), anchor.astype(np.float64), _IDENTITY.copy(), segmented)
+        if len(points) > 400:  # a regular subsample is as good for the fit and cheaper
+            points = points[:: int(np.ceil(len(points) / 400))]
+        band = max(2, int(round(self.scale)))
+        grown = cv2.dilate(mask.astype(np.uint8), np.ones((2 * band + 1, 2 * band + 1), np.uint8))
+        gap = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8))
+        ring_mask = (grown > 0) & (gap == 0) & ~similar
+        ring = np.column_stack([xs[ring_mask], ys[ring_mask]]).astype(np.float32)
+        if len(ring) > 400:
+            ring = ring[:: int(np.ceil(len(ring) / 400))]
+        return _Support(points, _sample(lab, points), anchor.astype(np.float64), _IDENTITY.copy(), segmented,
+                        seed.astype(np.float32), ring)
 
     # -- tracking ---------------------------------------------------------------------------
     def _fit(
@@ -274,76 +302,143 @@ class FlowTracker:
         support: _Support,
         source: np.ndarray,
         forward: np.ndarray,
-        backward: np.ndarray | None,
+        backward: np.ndarray,
+        origin: np.ndarray,
         lab: np.ndarray,
     ) -> tuple[np.ndarray | None, float]:
-        """Similarity transform taking ``source`` points to where the flow sends them, over
-        the consistent samples; returns (2x3 or None, share of samples used)."""
-        moved = source + _sample(forward, source)
+        """Rigid transform taking ``source`` points to where the flow (computed on a crop
+        whose top-left corner is ``origin``) sends them, over the consistent samples;
+        returns (2x3 or None, share of samples used)."""
+        moved = source + _sample(forward, source - origin)
         keep = np.linalg.norm(_sample(lab, moved) - support.colours, axis=1) <= self.colour_tolerance
-        if backward is not None:
-            back = moved + _sample(backward, moved)
-            keep &= np.linalg.norm(back - source, axis=1) <= self.fb_threshold * self.scale
+        back = moved + _sample(backward, moved - origin)
+        keep &= np.linalg.norm(back - source, axis=1) <= self.fb_threshold * self.scale
         if keep.sum() < 3:
             return None, float(keep.mean())
-        if not support.segmented:
-            shift = np.median(moved[keep] - source[keep], axis=0)
-            return np.hstack([np.eye(2), shift[:, None]]), float(keep.mean())
-        transform, inliers = cv2.estimateAffinePartial2D(
-            source[keep], moved[keep], method=cv2.RANSAC,
-            ransacReprojThreshold=0.5 * self.scale, maxIters=200, confidence=0.995, refineIters=10,
-        )
-        if transform is None:
-            return None, 0.0
-        return transform, float(inliers.sum()) / len(source)
+        transform, inliers = self._rigid(source[keep], moved[keep], support.segmented)
+        return transform, inliers / len(source)
 
-    def _register(self, support: _Support, guess: np.ndarray, gray: np.ndarray, lab: np.ndarray) -> np.ndarray | None:
-        """Re-register the support against the first frame: warp the current frame into the
-        first frame's coordinates by ``guess``, solve the residual DIS flow, and fit the
-        similarity that maps first-frame support points to where they are now."""
-        warped = cv2.warpAffine(gray, guess, (self.size, self.size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                borderMode=cv2.BORDER_REPLICATE)
-        # Only support points visible now (the colour at the guessed position still matches)
-        # carry information; the rest are occluded, e.g. by the pusher rod.
-        visible = np.linalg.norm(_sample(lab, _apply(guess, support.points)) - support.colours, axis=1)
-        visible = visible <= self.colour_tolerance
-        residual = self._dis.calc(self._first, warped, None)
-        back = self._dis.calc(warped, self._first, None)
-        refined = support.points + _sample(residual, support.points)
-        round_trip = np.linalg.norm(refined + _sample(back, refined) - support.points, axis=1)
-        now = _apply(guess, refined)
-        keep = visible & (round_trip <= self.fb_threshold * self.scale)
-        keep &= np.linalg.norm(_sample(lab, now) - support.colours, axis=1) <= self.colour_tolerance
-        if keep.sum() < max(3, 0.2 * len(keep)):
-            return None
-        if not support.segmented:
-            shift = np.median(now[keep] - support.points[keep], axis=0)
-            return np.hstack([np.eye(2), shift[:, None]])
-        transform, _ = cv2.estimateAffinePartial2D(
-            support.points[keep], now[keep], method=cv2.RANSAC,
-            ransacReprojThreshold=0.5 * self.scale, maxIters=200, confidence=0.995, refineIters=10,
-        )
-        return transform
+    def _likelihood(self, lab: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        """Soft "has the segment's colour" map: 1 within the tolerance, 0 at twice it,
+        slightly blurred so alignment scores vary smoothly below a pixel."""
+        distance = np.linalg.norm(lab - seed, axis=2)
+        like = np.clip(2.0 - distance / self.colour_tolerance, 0.0, 1.0).astype(np.float32)
+        return cv2.GaussianBlur(like, (0, 0), max(0.5, 0.35 * self.scale))
+
+    def _align(self, support: _Support, guesses: list[np.ndarray], like: np.ndarray) -> np.ndarray:
+        """Re-register the first frame's segment in the current frame: the rigid transform,
+        searched coarse to fine around ``guesses``, under which the segment's pixels have
+        its colour and the ring just outside it does not. Matching the first frame's
+        silhouette leaves no drift to accumulate; the pusher rod hiding part of the object
+        lowers every candidate's score alike, and the visible boundary still decides."""
+        inside, ring = support.points.astype(np.float64), support.ring.astype(np.float64)
+        w_in = 1.0 / max(len(inside), 1)
+        w_ring = 1.0 / max(len(ring), 1)
+
+        def scores(candidates: np.ndarray) -> np.ndarray:
+            # candidates [K, 3]: (angle, tx, ty), a rotation about the anchor's position under
+            # ``base`` followed by a translation.
+            cos = np.cos(candidates[:, 0]).astype(np.float32)[:, None]
+            sin = np.sin(candidates[:, 0]).astype(np.float32)[:, None]
+            total = np.zeros(len(candidates))
+            for rel, weight in ((rel_in, w_in), (rel_ring, -w_ring)):
+                if rel.shape[0] == 0:
+                    continue
+                moved = np.empty((len(candidates), rel.shape[0], 2), np.float32)
+                moved[..., 0] = cos * rel[:, 0] - sin * rel[:, 1] + (pivot[0] + candidates[:, 1:2])
+                moved[..., 1] = sin * rel[:, 0] + cos * rel[:, 1] + (pivot[1] + candidates[:, 2:3])
+                values = _sample(like, moved.reshape(-1, 2)).reshape(len(candidates), -1)
+                total += weight * values.sum(1)
+            return total
+
+        def transform_of(c: np.ndarray) -> np.ndarray:
+            cos, sin = np.cos(c[0]), np.sin(c[0])
+            rot = np.array([[cos, -sin], [sin, cos]])
+            delta = np.hstack([rot, (pivot - rot @ pivot + c[1:])[:, None]])
+            return _compose(delta, base)
+
+        best_transform, best_score = None, -np.inf
+        kept: list[np.ndarray] = []
+        for guess in guesses:  # a second guess only when it is not the first one again
+            if all(np.abs(_apply(guess, inside[:1]) - _apply(k, inside[:1])).max() > 0.5 for k in kept):
+                kept.append(guess)
+        for guess in kept:
+            base = guess
+            pivot = _apply(base, support.anchor[None])[0].astype(np.float32)
+            rel_in = (_apply(base, inside) - pivot).astype(np.float32)
+            rel_ring = (_apply(base, ring) - pivot).astype(np.float32)
+            centre = np.zeros(3)
+            for step, span, angle_step, angle_span in ((2.0, 3, 0.04, 2), (0.5, 2, 0.015, 1), (0.125, 2, 0.005, 1)):
+                offsets = np.arange(-span, span + 1) * step * self.scale / 4.0
+                angles = np.arange(-angle_span, angle_span + 1) * angle_step
+                grid = np.array(np.meshgrid(angles, offsets, offsets, indexing="ij")).reshape(3, -1).T
+                candidates = centre + grid
+                values = scores(candidates)
+                centre = candidates[int(np.argmax(values))]
+                score = float(values.max())
+            if score > best_score:
+                best_score, best_transform = score, transform_of(centre)
+        return best_transform
+
+    def _rigid(self, source: np.ndarray, target: np.ndarray, rotate: bool) -> tuple[np.ndarray, int]:
+        """RANSAC fit of a rigid image motion (rotation + translation; no scale, which lets a
+        partly occluded support collapse) ``source -> target``; a pure translation when
+        ``rotate`` is False. Returns the 2x3 transform and the inlier count."""
+        source = source.astype(np.float64)
+        target = target.astype(np.float64)
+        threshold = 0.5 * self.scale
+        n = len(source)
+        if rotate and n >= 2:
+            pairs = self._rng.integers(0, n, size=(64, 2))
+            ds, dt = source[pairs[:, 1]] - source[pairs[:, 0]], target[pairs[:, 1]] - target[pairs[:, 0]]
+            angles = np.arctan2(dt[:, 1], dt[:, 0]) - np.arctan2(ds[:, 1], ds[:, 0])
+            angles[np.linalg.norm(ds, axis=1) < 2.0] = 0.0  # too close to define a rotation
+        else:
+            pairs = self._rng.integers(0, n, size=(min(n, 64), 1))
+            angles = np.zeros(len(pairs))
+        cos, sin = np.cos(angles), np.sin(angles)
+        rot = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)  # [R, 2, 2]
+        anchor_s, anchor_t = source[pairs[:, 0]], target[pairs[:, 0]]
+        shift = anchor_t - np.einsum("rij,rj->ri", rot, anchor_s)
+        predicted = np.einsum("rij,nj->rni", rot, source) + shift[:, None]
+        inliers = np.linalg.norm(predicted - target[None], axis=2) <= threshold
+        best = int(np.argmax(inliers.sum(1)))
+        keep = inliers[best]
+        if keep.sum() < 2:
+            return None, 0
+        for _ in range(2):  # least-squares refit on the inliers (Kabsch in 2-D), then re-select
+            transform = _procrustes(source[keep], target[keep], rotate)
+            residual = np.linalg.norm(_apply(transform, source) - target, axis=1)
+            keep = residual <= threshold
+            if keep.sum() < 2:
+                return None, 0
+        return _procrustes(source[keep], target[keep], rotate), int(keep.sum())
 
     def update(self, frame: np.ndarray) -> np.ndarray:
         """Advance the track to RGB frame ``frame``; returns the new pixels (task resolution)."""
         start = time.perf_counter()
         gray, lab = self._prepare(frame)
-        forward = self._dis.calc(self._prev, gray, None)
-        backward = self._dis.calc(gray, self._prev, None)
+        # The flow is only read near the supports: solve it on a crop around them (with room
+        # for several steps of motion), which costs a fraction of the full frame.
+        placed = np.concatenate([_apply(sp.transform, sp.points) for sp in self._supports])
+        margin = 10.0 * self.scale
+        lo = np.clip(np.floor(placed.min(0) - margin), 0, self.size - 32).astype(int)
+        hi = np.clip(np.ceil(placed.max(0) + margin), lo + 32, self.size).astype(int)
+        origin = lo.astype(np.float64)
+        crop = (slice(lo[1], hi[1]), slice(lo[0], hi[0]))
+        before, after = np.ascontiguousarray(self._prev[crop]), np.ascontiguousarray(gray[crop])
+        forward = self._dis.calc(before, after, None)
+        backward = self._dis.calc(after, before, None)
         all_direct = True
         pixels = np.empty((len(self._supports), 2))
         for i, support in enumerate(self._supports):
             current = _apply(support.transform, support.points)
-            step, _ = self._fit(support, current, forward, backward, lab)
+            step, _ = self._fit(support, current, forward, backward, origin, lab)
             chained = support.transform if step is None else _compose(step, support.transform)
             chosen = chained
-            if self.reregister:
-                registered = self._register(support, chained, gray, lab)
-                if registered is not None:
-                    gap = np.linalg.norm(_apply(registered, support.anchor[None]) - _apply(chained, support.anchor[None]))
-                    if gap <= self.gate * self.scale:
-                        chosen = registered
+            if self.reregister and support.segmented:
+                like = self._likelihood(lab, support.seed)
+                chosen = self._align(support, [chained, support.transform], like)
             all_direct &= chosen is not chained
             support.transform = chosen
             pixels[i] = _apply(chosen, support.anchor[None])[0, ::-1]

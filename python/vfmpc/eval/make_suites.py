@@ -6,8 +6,9 @@ elongated boxes and T shapes; capsules are left out because a capsule rolls when
 point fixed to a rolling body turns away from the camera), a novel distractor elsewhere in the
 bin, one designated pixel at the object's top centre and a goal 4–6 px away at 64×64. Every
 task is a push the pusher can make: it starts 5–8 cm behind the object's centre relative to
-the goal direction (within ±40°), clear of the object, and the designated pixel is not hidden
-by the pusher rod at the start. Each task uses another camera (robot id 0–9).
+the goal direction (within ±40°), clear of the object, moving straight along the goal
+direction it meets the object (at least 4 mm overlap), and the pusher rod hides no part of the
+object at the start. Each task uses another camera (robot id 0–9).
 
 ``rotate`` — 10 tasks with two designated pixels at the two ends of an elongated novel object
 and world-space goals that turn the object 25–40° about its centre; the pusher starts 4–6 cm
@@ -88,6 +89,22 @@ def _visible(env: Any, obj: int, pixel: np.ndarray, size: int = 256) -> bool:
     return window.size > 0 and bool(np.all(window == obj))
 
 
+def _unoccluded(env: Any, scene: dict[str, Any], index: int, size: int = 256) -> bool:
+    """The pusher rod hides no part of the target at the start: the target covers as many
+    pixels as it does with the pusher parked in the far corner (``env`` is left reset to
+    ``scene``)."""
+    from vfmpc.sim.scene import PUSHER_LIMIT
+
+    visible = int((env.render_segmentation(size) == 0).sum())
+    target = np.asarray(scene["objects"][0]["pos"])
+    corners = [np.array([sx, sy]) * PUSHER_LIMIT for sx in (-1, 1) for sy in (-1, 1)]
+    far = max(corners, key=lambda c: float(np.linalg.norm(c - target)))
+    env.reset(seed=index, options={"scene": {**scene, "pusher": far.tolist()}})
+    alone = int((env.render_segmentation(size) == 0).sum())
+    env.reset(seed=index, options={"scene": scene})
+    return visible >= alone
+
+
 def _pixel_offset_along(env: Any, point: np.ndarray, direction: np.ndarray, pixels: float) -> tuple[float, np.ndarray]:
     """World distance along ``direction`` (table plane) that moves ``point``'s pixel by
     ``pixels``, and the resulting pixel offset."""
@@ -121,11 +138,14 @@ def _place(env: Any, rng: np.random.Generator, index: int, target: Any, pos: np.
         objects.append(_object_dict(*extra))
     scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
     env.reset(seed=index, options={"scene": scene})
+    if not _unoccluded(env, scene, index):
+        return None
     return scene
 
 
 def _push_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
     from vfmpc.sim import objects as lib
+    from vfmpc.sim.scene import PUSHER_RADIUS
 
     while True:
         target = _sample_target(rng, elongated=False)
@@ -137,6 +157,11 @@ def _push_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]
         behind_angle = goal_angle + math.radians(rng.uniform(-40.0, 40.0))
         behind = 0.05 + 0.03 * rng.random()
         pusher = pos - behind * np.array([math.cos(behind_angle), math.sin(behind_angle)])
+        # A push the pusher can make: moving straight along the goal direction it meets the
+        # object (an elongated object seen from its long side can otherwise slip past).
+        path = [pusher + d * direction for d in np.linspace(0.0, 0.1, 41)]
+        if min(_footprint_gap(p, pos, yaw, half) for p in path) > PUSHER_RADIUS - 0.004:
+            continue
         scene = _place(env, rng, index, target, pos, yaw, half, pusher)
         if scene is None:
             continue
