@@ -394,13 +394,24 @@ fn robust_cholesky(cov: &DMatrix<f64>) -> (DMatrix<f64>, bool) {
     (DMatrix::from_diagonal(&cov.diagonal().map(|v| v.max(0.0).sqrt())), false)
 }
 
-/// Orders sample indices best first: descending score, NaN last, ties by index.
-fn rank(scores: &[f64]) -> Vec<usize> {
+/// The `k` best sample indices, best first: descending score, NaN last, ties by index.
+/// A selection then a sort of the `k` (the comparator is a total order, so the result is
+/// the same as a stable full sort, at O(M + K log K)).
+fn rank_top(scores: &[f64], k: usize) -> Vec<usize> {
+    let better = |&i: &usize, &j: &usize| match (scores[i].is_nan(), scores[j].is_nan()) {
+        (false, false) => scores[j].partial_cmp(&scores[i]).unwrap_or(Ordering::Equal).then(i.cmp(&j)),
+        (a, b) => a.cmp(&b).then(i.cmp(&j)),
+    };
     let mut order: Vec<usize> = (0..scores.len()).collect();
-    order.sort_by(|&i, &j| match (scores[i].is_nan(), scores[j].is_nan()) {
-        (false, false) => scores[j].partial_cmp(&scores[i]).unwrap_or(Ordering::Equal),
-        (a, b) => a.cmp(&b),
-    });
+    let k = k.min(order.len());
+    if k == 0 {
+        return Vec::new();
+    }
+    if k < order.len() {
+        order.select_nth_unstable_by(k - 1, better);
+        order.truncate(k);
+    }
+    order.sort_unstable_by(better);
     order
 }
 
@@ -622,7 +633,7 @@ impl CemPlanner {
         check_counts(pending.count, k)?;
         let pending = self.pending.take().expect("checked above");
         let d = self.dim;
-        let order = rank(scores);
+        let order = rank_top(scores, k);
         let row = |i: usize| &pending.samples[i * d..(i + 1) * d];
 
         let top = order[0];
@@ -782,7 +793,10 @@ mod tests {
 
     #[test]
     fn nan_scores_rank_last_and_never_become_best() {
-        assert_eq!(rank(&[f64::NAN, 1.0, 3.0, f64::NAN, 2.0]), vec![2, 4, 1, 0, 3]);
+        let scores = [f64::NAN, 1.0, 3.0, f64::NAN, 2.0, 3.0];
+        assert_eq!(rank_top(&scores, 6), vec![2, 5, 4, 1, 0, 3]);
+        assert_eq!(rank_top(&scores, 3), vec![2, 5, 4]);
+        assert_eq!(rank_top(&scores, 5), vec![2, 5, 4, 1, 0]);
         let mut p = CemPlanner::new(cfg(1, 1)).unwrap();
         p.ask(Some(4), Some(2)).unwrap();
         p.tell(&[f64::NAN; 4], None).unwrap();

@@ -1,0 +1,47 @@
+//! Criterion bench of one CEM round (ask + tell) at M = 1000, H = 3, A = 2: tied and untied
+//! actions, full and diagonal covariance, plus the paper's replanning round (M = 20).
+use _core::cem::{CemConfig, CemPlanner, CovarianceKind};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use std::hint::black_box;
+
+fn planner(tie_actions: bool, covariance: CovarianceKind, samples: usize) -> CemPlanner {
+    let mut cfg = CemConfig::new(2, 3, vec![-1.0; 2], vec![1.0; 2]);
+    cfg.samples = samples;
+    cfg.elites = (samples / 10).max(1);
+    cfg.tie_actions = tie_actions;
+    cfg.covariance = covariance;
+    CemPlanner::new(cfg).expect("valid bench configuration")
+}
+
+/// Scores a round with a quadratic around a fixed target; the planner state is put back to
+/// its start each round (via `reset`) so every iteration measures the same work.
+fn round(p: &mut CemPlanner, scores: &mut Vec<f64>) {
+    let actions = p.ask(None, None).expect("ask");
+    scores.clear();
+    scores.extend(actions.chunks(6).map(|s| -s.iter().map(|&v| (v as f64 - 0.3).powi(2)).sum::<f64>()));
+    p.tell(scores, None).expect("tell");
+    black_box(p.best());
+}
+
+fn bench_cem(c: &mut Criterion) {
+    let mut group = c.benchmark_group("cem_ask_tell");
+    for samples in [1000usize, 20] {
+        for (tie, tie_name) in [(true, "tied"), (false, "untied")] {
+            for covariance in [CovarianceKind::Full, CovarianceKind::Diag] {
+                let id = BenchmarkId::new(format!("{tie_name}_{}", covariance.name()), format!("M{samples}"));
+                let mut p = planner(tie, covariance, samples);
+                let mut scores = Vec::with_capacity(samples);
+                group.bench_function(id, |b| {
+                    b.iter(|| {
+                        round(&mut p, &mut scores);
+                        p.reset(None);
+                    })
+                });
+            }
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_cem);
+criterion_main!(benches);
