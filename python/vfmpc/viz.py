@@ -27,7 +27,10 @@ def _upscale(image: np.ndarray, size: int) -> np.ndarray:
         image = np.clip(np.asarray(image, np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
     if image.shape[0] == size:
         return image.copy()
-    return cv2.resize(image, (size, size), interpolation=cv2.INTER_NEAREST)
+    # Nearest neighbour keeps 64x64 pixels crisp when enlarged; area averaging avoids
+    # aliasing when a large render is shrunk.
+    method = cv2.INTER_NEAREST if size > image.shape[0] else cv2.INTER_AREA
+    return cv2.resize(image, (size, size), interpolation=method)
 
 
 def _to_panel(pixels: np.ndarray, image_size: int, panel: int) -> np.ndarray:

@@ -331,12 +331,13 @@ def evaluate(
     partial_path: str | Path | None = None,
     checkpoint_name: str = "",
     progress: bool = True,
-    on_episode: Callable[[str, dict], None] | None = None,
+    on_episode: Callable[[str, dict, EpisodeTrace | None], None] | None = None,
 ) -> dict[str, list[dict]]:
     """Run every (method, task, repeat) episode; returns per-method lists of episode records.
 
     With ``partial_path``, each finished episode is appended there and a rerun of the same
-    evaluation skips it (resumable)."""
+    evaluation skips it (resumable). ``on_episode(label, record, trace)`` is called after
+    every episode run here (``trace`` is None unless GIFs are written)."""
     from tqdm import tqdm
 
     from vfmpc.sim import PushEnv
@@ -378,7 +379,7 @@ def evaluate(
                 with partial.open("a") as fh:
                     fh.write(json.dumps({"key": key, "method": spec.label, "record": record}) + "\n")
             if on_episode is not None:
-                on_episode(spec.label, record)
+                on_episode(spec.label, record, trace)
     finally:
         bar.close()
         env.close()

@@ -1,0 +1,106 @@
+"""``vfmpc demo`` (what ``make demo`` runs): the ``default`` suite — ten pushes of objects the
+model never saw — with the shipped checkpoint and every method, then the paper's Table I
+analogue, the planner's timing, one GIF per episode and the JSON, all under ``results/``."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vfmpc.eval.harness import METHODS, EvalConfig, evaluate, parse_methods, write_json_atomic
+from vfmpc.eval.report import format_report, summarize
+from vfmpc.eval.tasks import load_tasks
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="results", help="folder for demo.json, gifs/ and summary.png")
+    parser.add_argument("--tasks", default="default", help="suite or task file (default: the default suite)")
+    parser.add_argument("--checkpoint", default="default", help="model checkpoint (default: the shipped one)")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-gif", action="store_true", help="skip the GIFs (faster)")
+
+
+class _LastFrames:
+    """Collects each episode's last camera frame, with its markers, for the summary sheet."""
+
+    def __init__(self, image_size: int):
+        self.image_size = image_size
+        self.tiles: list[np.ndarray] = []
+        self.labels: list[str] = []
+
+    def __call__(self, label: str, record: dict, trace) -> None:
+        from vfmpc.viz import draw_markers
+
+        if trace is None or not trace.frames:
+            return
+        frame = draw_markers(trace.frames[-1], self.image_size, trace.truth[-1], trace.goals, trace.tracked[-1])
+        self.tiles.append(frame)
+        self.labels.append(f"{label} {record['task']}: {record['final']:.1f} px")
+
+    def write(self, path: Path, columns: int) -> Path | None:
+        import imageio.v2 as imageio
+
+        from vfmpc.viz import contact_sheet
+
+        if not self.tiles:
+            return None
+        imageio.imwrite(path, contact_sheet(self.tiles, columns, self.labels, panel=self.tiles[0].shape[0]))
+        return path
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        suite = load_tasks(args.tasks)
+        methods = parse_methods(args.methods)
+        if args.repeats < 1:
+            raise ValueError(f"repeats: expected >= 1, got {args.repeats}")
+    except ValueError as exc:
+        print(f"vfmpc demo: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    predictor = None
+    if any(m.kind == "visual_mpc" for m in methods):
+        from vfmpc.model import load_predictor
+
+        predictor = load_predictor(args.checkpoint)
+    episodes = len(methods) * len(suite.tasks) * args.repeats
+    print(
+        f"vfmpc demo: {len(suite.tasks)} tasks of suite '{suite.name}' x {len(methods)} methods "
+        f"x {args.repeats} repeat(s) = {episodes} episodes; checkpoint '{args.checkpoint}'"
+    )
+    start = time.perf_counter()
+    config = EvalConfig()
+    last_frames = _LastFrames(suite.image_size)
+    results = evaluate(
+        suite,
+        methods,
+        predictor,
+        repeats=args.repeats,
+        seed=args.seed,
+        config=config,
+        gif_dir=None if args.no_gif else out / "gifs",
+        partial_path=out / "demo.partial.jsonl",
+        checkpoint_name=str(args.checkpoint),
+        on_episode=last_frames,
+    )
+    summary = summarize(results, suite=suite.name, config=config.__dict__, checkpoint=str(args.checkpoint))
+    summary["seed"], summary["repeats"] = args.seed, args.repeats
+    summary["wall_s"] = time.perf_counter() - start
+    print()
+    print(format_report(summary))
+    write_json_atomic(out / "demo.json", summary)
+    (out / "demo.partial.jsonl").unlink(missing_ok=True)
+    print(f"\nresults: {out / 'demo.json'}")
+    if not args.no_gif:
+        sheet = last_frames.write(out / "summary.png", columns=len(suite.tasks))
+        print(f"GIFs:    {out / 'gifs'}/<method>/<task>_r<repeat>.gif" + (f"\nsummary: {sheet}" if sheet else ""))
+    print(f"wall time {summary['wall_s']:.0f} s")
+    return 0

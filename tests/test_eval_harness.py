@@ -1,0 +1,145 @@
+"""``vfmpc eval`` end to end: episodes, the report JSON, GIFs, resuming, method specs."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from vfmpc.eval import harness
+from vfmpc.eval.harness import EvalConfig, evaluate, parse_methods
+from vfmpc.eval.tasks import TaskSuite, load_tasks
+
+SMALL_MPC = "visual_mpc[first_samples=8;first_iterations=2;replan_samples=8;elites=4]"
+SMALL_ORACLE = "oracle_mpc[first_samples=8;first_iterations=2;replan_samples=8;elites=4]"
+
+
+@pytest.fixture(scope="module")
+def untrained_checkpoint(tmp_path_factory):
+    """A real (untrained) CDNA checkpoint written by the model package: it exercises the
+    whole predict_flows -> score_cdna path; planning quality is not what this tests."""
+    import torch
+
+    from vfmpc.model.cdna import CDNA, CDNAConfig
+    from vfmpc.model.checkpoint import save_weights
+
+    torch.manual_seed(0)
+    config = CDNAConfig(image_size=64, width=0.125)
+    path = tmp_path_factory.mktemp("ckpt") / "untrained.pt"
+    save_weights(path, config, CDNA(config).state_dict())
+    return str(path)
+
+
+def cli_args(**overrides) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    harness.add_arguments(parser)
+    argv = []
+    for key, value in overrides.items():
+        flag = "--" + key.replace("_", "-")
+        argv += [flag] if value is True else [flag, str(value)]
+    return parser.parse_args(argv)
+
+
+def test_eval_cli_writes_the_table_json_and_gifs(tmp_path, untrained_checkpoint, capsys):
+    out = tmp_path / "r.json"
+    args = cli_args(
+        tasks="default", limit=1, steps=3, methods=f"initial,{SMALL_MPC},{SMALL_ORACLE}",
+        checkpoint=untrained_checkpoint, json=out, gif=tmp_path / "gifs", quiet=True,
+    )
+    assert harness.run(args) == 0
+    printed = capsys.readouterr().out
+    assert "final dist (px, truth)" in printed and "total/model" in printed
+    data = json.loads(out.read_text())
+    assert set(data["methods"]) == {"initial", SMALL_MPC, SMALL_ORACLE}
+    for entry in data["methods"].values():
+        assert set(entry["final_distance"]) >= {"mean", "std"}
+        (row,) = entry["per_task"]
+        assert row["task"] == "push00" and row["repeat"] == 0 and row["steps"] == 3
+        assert len(row["distance_per_step"]) == 4
+        assert row["initial"] == pytest.approx(row["distance_per_step"][0])
+        assert row["final"] == pytest.approx(row["distance_per_step"][-1])
+    initial = data["methods"]["initial"]["per_task"][0]
+    assert initial["final"] == pytest.approx(initial["initial"], abs=0.05)  # nothing moved
+    timing = data["timing"][SMALL_MPC]
+    assert timing["first_plan"]["samples"] == 8 and timing["first_plan"]["iterations"] == 2
+    assert timing["replan"]["count"] == 2
+    for key in ("model_ms", "scoring_ms", "cem_ms", "flow_ms", "total_ms", "total_over_model"):
+        assert timing["replan"][key] >= 0.0
+    import imageio.v2 as imageio
+
+    for label in ("initial", SMALL_MPC):
+        gif = tmp_path / "gifs" / harness._safe_name(label) / "push00_r0.gif"
+        frames = imageio.mimread(gif)
+        assert len(frames) == 4  # the start and one frame per step
+    mpc_frame = imageio.mimread(tmp_path / "gifs" / harness._safe_name(SMALL_MPC) / "push00_r0.gif")[0]
+    initial_frame = imageio.mimread(tmp_path / "gifs" / "initial" / "push00_r0.gif")[0]
+    assert mpc_frame.shape[1] > initial_frame.shape[1]  # + predicted frames and heatmap
+    assert not (tmp_path / "r.partial.jsonl").exists()
+
+
+def test_evaluation_resumes_from_finished_episodes(tmp_path, monkeypatch):
+    suite = load_tasks("default")
+    suite = TaskSuite(suite.name, suite.image_size, suite.tasks[:2], "")
+    methods = parse_methods("initial,random")
+    partial = tmp_path / "p.jsonl"
+    config = EvalConfig(steps=2)
+    first = evaluate(suite, methods, config=config, partial_path=partial, progress=False)
+    assert len(partial.read_text().splitlines()) == 4
+
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("a finished episode ran again")
+
+    monkeypatch.setattr(harness, "run_episode", must_not_run)
+    again = evaluate(suite, methods, config=config, partial_path=partial, progress=False)
+    assert again == json.loads(json.dumps(first))
+    # A different evaluation (other settings) does not reuse them.
+    with pytest.raises(AssertionError, match="ran again"):
+        evaluate(suite, methods, config=EvalConfig(steps=3), partial_path=partial, progress=False)
+
+
+def test_repeats_are_reproducible_and_differ_by_seed():
+    suite = load_tasks("default")
+    suite = TaskSuite(suite.name, suite.image_size, suite.tasks[:1], "")
+    methods = parse_methods("random")
+    config = EvalConfig(steps=4)
+    a = evaluate(suite, methods, repeats=2, seed=1, config=config, progress=False)["random"]
+    b = evaluate(suite, methods, repeats=2, seed=1, config=config, progress=False)["random"]
+    assert [r["final"] for r in a] == [r["final"] for r in b]
+    assert a[0]["final"] != a[1]["final"]
+
+
+def test_method_specs_parse_and_fail_clearly():
+    specs = parse_methods("initial,visual_mpc[cost=distance;goal_sigma=1.5],visual_mpc,servo[tracker=oracle]")
+    assert [s.label for s in specs] == [
+        "initial", "visual_mpc[cost=distance;goal_sigma=1.5]", "visual_mpc", "servo[tracker=oracle]",
+    ]
+    assert dict(specs[1].options) == {"cost": "distance", "goal_sigma": 1.5}
+    for bad, message in [
+        ("teleport", "unknown method"),
+        ("visual_mpc[cost=hinge]", "expected logprob or distance"),
+        ("random[cost=distance]", "takes no options"),
+        ("visual_mpc[first_samples=many]", "bad value"),
+        ("visual_mpc[tracker]", "key=value"),
+        ("initial,initial", "duplicate"),
+        ("", "no method"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            parse_methods(bad)
+
+
+def test_cli_rejects_bad_arguments(capsys):
+    assert harness.run(cli_args(tasks="nowhere.json", quiet=True)) == 2
+    assert "neither a built-in suite" in capsys.readouterr().err
+    assert harness.run(cli_args(methods="initial,fly", quiet=True)) == 2
+    assert harness.run(cli_args(methods="initial", limit=0, quiet=True)) == 2
+
+
+def test_angle_metrics_on_a_rotate_task():
+    suite = load_tasks("rotate")
+    suite = TaskSuite(suite.name, suite.image_size, suite.tasks[:1], "")
+    results = evaluate(suite, parse_methods("initial"), config=EvalConfig(steps=2), progress=False)
+    (row,) = results["initial"]
+    assert row["angle_error_final_deg"] == pytest.approx(row["angle_error_initial_deg"], abs=0.5)
+    assert abs(row["achieved_rotation_deg"]) < 0.5 and row["right_way"] is False
+    assert np.isfinite(row["commanded_rotation_deg"]) and abs(row["commanded_rotation_deg"]) > 10

@@ -1,0 +1,152 @@
+"""Task files: clear errors naming the field, and the built-in suites as specified."""
+from __future__ import annotations
+
+import copy
+import json
+import math
+
+import numpy as np
+import pytest
+
+from vfmpc.eval.tasks import load_tasks, parse_tasks
+
+TASK = {
+    "name": "t0",
+    "seed": 7,
+    "robot": 3,
+    "steps": 15,
+    "pusher": [0.05, -0.12],
+    "objects": [
+        {"shape": "box", "size": [0.03, 0.02, 0.02], "pos": [0.0, 0.0], "yaw": 0.4,
+         "rgba": [0.8, 0.2, 0.2, 1], "mass": 0.1, "friction": 0.6}
+    ],
+    "designated": [{"object": 0, "local": [0.0, 0.0]}],
+    "goals": [{"offset_px": [0.0, 5.0]}],
+}
+
+
+def suite_with(**changes) -> dict:
+    task = copy.deepcopy(TASK)
+    for key, value in changes.items():
+        if value is None:
+            del task[key]
+        else:
+            task[key] = value
+    return {"image_size": 64, "tasks": [task]}
+
+
+def test_the_documented_example_parses():
+    suite = parse_tasks(suite_with(), "example.json")
+    task = suite.tasks[0]
+    assert suite.image_size == 64 and task.name == "t0" and task.steps == 15
+    assert task.designated[0].object == 0 and task.goals[0].kind == "offset_px"
+    assert task.scene()["objects"][0]["shape"] == "box"
+    # Round trip through the writer.
+    assert parse_tasks(json.loads(json.dumps(suite.to_dict())), "again.json").tasks[0] == task
+
+
+@pytest.mark.parametrize(
+    "changes,message",
+    [
+        ({"objects": [dict(TASK["objects"][0], shape="sphere")]}, r"tasks\[0\]\.objects\[0\]\.shape: unknown shape 'sphere'"),
+        ({"objects": [dict(TASK["objects"][0], size=[0.03, 0.02])]}, r"tasks\[0\]\.objects\[0\]\.size: a box needs 3 numbers"),
+        ({"steps": None}, r"tasks\[0\]\.steps: missing required field"),
+        ({"goals": None}, r"tasks\[0\]\.goals: missing required field"),
+        ({"designated": [{"object": 2, "local": [0, 0]}]}, r"tasks\[0\]\.designated\[0\]\.object: index 2 out of range \(the task has 1 object\)"),
+        ({"designated": [{"object": 0}]}, r"tasks\[0\]\.designated\[0\]\.local: missing required field"),
+        ({"goals": [{"teleport": [1, 2]}]}, r"tasks\[0\]\.goals\[0\]\.teleport: unknown goal type"),
+        ({"goals": [{"pixel": [1, 2], "offset_px": [0, 1]}]}, r"tasks\[0\]\.goals\[0\]: expected exactly one of"),
+        ({"goals": [{"pixel": [70, 2]}]}, r"tasks\[0\]\.goals\[0\]\.pixel: .* outside the 64x64 image"),
+        ({"goals": [{"world": [0.1]}]}, r"tasks\[0\]\.goals\[0\]\.world: expected a list of 2 or 3 numbers"),
+        ({"goals": []}, r"tasks\[0\]\.goals: expected a list of 1 goals"),
+        ({"pusher": [0.05]}, r"tasks\[0\]\.pusher: expected a list of 2 numbers"),
+        ({"pusher": [0.5, 0.0]}, r"tasks\[0\]\.pusher: .* outside the pusher range"),
+        ({"steps": 0}, r"tasks\[0\]\.steps: expected an integer >= 1"),
+        ({"robot": "three"}, r"tasks\[0\]\.robot: expected an integer"),
+        ({"colour": "red"}, r"tasks\[0\]\.colour: unknown field"),
+    ],
+)
+def test_errors_name_the_file_and_the_field(changes, message):
+    with pytest.raises(ValueError, match=r"^bad\.json: " + message):
+        parse_tasks(suite_with(**changes), "bad.json")
+
+
+def test_suite_level_errors():
+    with pytest.raises(ValueError, match=r"^s\.json: tasks: missing required field"):
+        parse_tasks({"image_size": 64}, "s.json")
+    with pytest.raises(ValueError, match=r"tasks: expected a non-empty list"):
+        parse_tasks({"tasks": []}, "s.json")
+    with pytest.raises(ValueError, match=r"image_size: expected an integer"):
+        parse_tasks({"image_size": "64", "tasks": [TASK]}, "s.json")
+    with pytest.raises(ValueError, match=r"tasks\[1\]\.name: duplicate name 't0'"):
+        parse_tasks({"tasks": [TASK, TASK]}, "s.json")
+    with pytest.raises(ValueError, match=r"expected a JSON object"):
+        parse_tasks([TASK], "s.json")
+
+
+def test_load_tasks_reports_missing_files_and_bad_json(tmp_path):
+    with pytest.raises(ValueError, match="neither a built-in suite"):
+        load_tasks(tmp_path / "missing.json")
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    with pytest.raises(ValueError, match=r"broken\.json: not valid JSON"):
+        load_tasks(broken)
+    good = tmp_path / "mine.json"
+    good.write_text(json.dumps(suite_with()))
+    assert load_tasks(good).name == "mine"
+
+
+@pytest.fixture(scope="module")
+def env():
+    from vfmpc.sim import PushEnv
+
+    env = PushEnv(image_size=64)
+    yield env
+    env.close()
+
+
+def test_default_suite_matches_its_specification(env):
+    """10 novel-object pushes, 4-6 px from the goal, the pusher 5-8 cm behind the object
+    w.r.t. the goal direction (within 40 degrees)."""
+    from vfmpc.sim import classify_object
+
+    suite = load_tasks("default")
+    assert suite.name == "default" and len(suite.tasks) == 10 and suite.image_size == 64
+    assert len({t.robot for t in suite.tasks}) == 10
+    for task in suite.tasks:
+        for obj in task.objects:
+            assert classify_object(obj["shape"], np.asarray(obj["size"]), np.asarray(obj["rgba"])) == "novel"
+        env.reset(seed=task.seed, options={"scene": task.scene()})
+        start, goals = task.resolve(env, 64)
+        distance = float(np.linalg.norm(goals - start))
+        assert 4.0 - 1e-6 <= distance <= 6.0 + 1e-6, (task.name, distance)
+        # Goal direction on the table: where the designated point would have to go.
+        point = env.body_point(0, [0.0, 0.0])
+        goal_xy = env.pixel_to_table(goals, height=point[2])[0]
+        direction = goal_xy - point[:2]
+        behind = np.asarray(task.objects[0]["pos"]) - np.asarray(task.pusher)
+        assert 0.05 - 1e-3 <= np.linalg.norm(behind) <= 0.08 + 1e-3, task.name
+        cos = behind @ direction / np.linalg.norm(behind) / np.linalg.norm(direction)
+        assert math.degrees(math.acos(np.clip(cos, -1, 1))) <= 40.5, task.name
+
+
+def test_rotate_suite_asks_for_rotations(env):
+    suite = load_tasks("rotate")
+    assert len(suite.tasks) == 10
+    for task in suite.tasks:
+        assert len(task.designated) == 2 and all(g.kind == "world" for g in task.goals)
+        env.reset(seed=task.seed, options={"scene": task.scene()})
+        start, goals = task.resolve(env, 64)
+        a, b = start[1] - start[0], goals[1] - goals[0]
+        turn = math.degrees(math.atan2(a[1] * b[0] - a[0] * b[1], a @ b))
+        assert 10.0 <= abs(turn) <= 60.0, (task.name, turn)  # 25-40 deg on the table, seen obliquely
+        assert task.name.endswith("ccw") or task.name.endswith("cw")
+
+
+def test_builtin_suites_are_what_the_generator_writes(tmp_path):
+    from vfmpc.eval.make_suites import main
+    from vfmpc.eval.tasks import TASKS_DIR
+
+    assert main(["--out", str(tmp_path)]) == 0
+    for name in ("default", "rotate"):
+        assert (tmp_path / f"{name}.json").read_text() == (TASKS_DIR / f"{name}.json").read_text()
