@@ -14,6 +14,74 @@ def set_num_threads(n: int = 0) -> None:
 def num_threads() -> int:
     """Number of worker threads the kernels run on."""
 
+# --- Flow propagation and scoring (rust/flow.rs, rust/score.rs, rust/py_flow.rs) --------
+#
+# Operator (r = k // 2, zeros outside the image; the cross-correlation of
+# torch.nn.functional.conv2d(padding=r)), per step:
+#   CDNA:  P'(y,x) = m0(y,x)·P(y,x) + Σ_c m_c(y,x)·Σ_{i,j} K_c(i,j)·P(y+i−r, x+j−r)
+#   dense: P'(y,x) = Σ_{i,j} F(y,x,i,j)·P(y+i−r, x+j−r)
+# Pixels and goals are float64 [P, 2] (row, col) inside [0, h−1] × [0, w−1]; an integer
+# pixel starts one-hot, a fractional one is split bilinearly over its four neighbours.
+# Only the support window of each distribution (the start window grown by r per step) is
+# computed: exact, values outside it are zero. Only values inside those windows are read,
+# and they are checked for NaN/inf (ValueError) as they are read; kernels are checked in
+# full. float32 arrays are read in place when C-contiguous, else copied once; another
+# dtype raises TypeError. The GIL is released while the kernels run.
+
+def propagate_cdna(
+    kernels: NDArray[np.float32],
+    masks: NDArray[np.float32],
+    pixels: ArrayLike,
+) -> NDArray[np.float32]:
+    """Distributions of ``pixels`` after the last step: float32 ``[M, P, h, w]``.
+
+    ``kernels`` float32 ``[M, H, C, k, k]`` (k odd, C >= 1, H >= 1), ``masks`` float32
+    ``[M, H, C+1, h, w]`` (channel 0 is the identity), ``pixels`` ``[P, 2]`` (row, col).
+    """
+
+def propagate_dense(flows: NDArray[np.float32], pixels: ArrayLike) -> NDArray[np.float32]:
+    """Distributions after the last step of a dense flow ``[M, H, h, w, k, k]``:
+    float32 ``[M, P, h, w]``."""
+
+def score_cdna(
+    kernels: NDArray[np.float32],
+    masks: NDArray[np.float32],
+    pixels: ArrayLike,
+    goals: ArrayLike,
+    cost: str = "logprob",
+    eps: float = 1e-12,
+    goal_sigma: float = 0.0,
+    pixel_weights: ArrayLike | None = None,
+    step_weights: ArrayLike | None = None,
+) -> NDArray[np.float64]:
+    """Scores float64 ``[M]``, higher is better; no full-image map is built.
+
+    ``score = Σ_t s_t · Σ_p w_p · cost(P_{p,t}, g_p)`` over steps t = 1..H and pixels p,
+    with ``goals`` ``[P, 2]`` (row, col, may be fractional), ``pixel_weights`` ``w`` (length
+    P, default ones) and ``step_weights`` ``s`` (length H, default: only the last step,
+    weight 1); weights finite and >= 0.
+
+    - ``cost="logprob"`` (the paper), ``goal_sigma=0``: ``log(P(g) + eps)``; at a
+      fractional goal ``P(g)`` is the bilinear interpolation of its four neighbours.
+    - ``cost="logprob"``, ``goal_sigma=σ>0``: ``log(Σ_yx P(y,x)·exp(−‖(y,x)−g‖²/2σ²) + eps)``.
+    - ``cost="distance"``: ``−Σ_yx P(y,x)·‖(y,x)−g‖ / Σ_yx P(y,x)`` (expected distance; if
+      no mass is left in the image, the image diagonal). ``goal_sigma`` must be 0.
+
+    ``eps`` must be finite and > 0, ``goal_sigma`` finite and >= 0.
+    """
+
+def score_dense(
+    flows: NDArray[np.float32],
+    pixels: ArrayLike,
+    goals: ArrayLike,
+    cost: str = "logprob",
+    eps: float = 1e-12,
+    goal_sigma: float = 0.0,
+    pixel_weights: ArrayLike | None = None,
+    step_weights: ArrayLike | None = None,
+) -> NDArray[np.float64]:
+    """``score_cdna`` for a dense flow ``[M, H, h, w, k, k]``."""
+
 # --- CEM planner (rust/cem.rs, rust/py_cem.rs) -------------------------------------------
 
 class CEMPlanner:
