@@ -189,7 +189,8 @@ class FlowTracker:
     image_size: the task resolution the pixels are expressed in.
     size: the camera resolution the flow runs at (``None``: the observation image itself).
     preset: DIS preset, ``"ultrafast"``, ``"fast"`` or ``"medium"``.
-    radius: largest distance of a support pixel from its point, in task pixels.
+    radius: largest distance of a support pixel from its point, in task pixels (large
+        enough for a whole object face: a face cut short has a false boundary).
     colour_tolerance: Lab distance for "the same colour" (segmentation and occlusion test).
     fb_threshold: forward–backward round-trip error, in task pixels, above which a flow
         sample is rejected.
@@ -203,7 +204,7 @@ class FlowTracker:
         image_size: int,
         size: int | None = 256,
         preset: str = "medium",
-        radius: float = 10.0,
+        radius: float = 24.0,
         colour_tolerance: float = 14.0,
         fb_threshold: float = 0.25,
         reregister: bool = True,
@@ -283,7 +284,12 @@ class FlowTracker:
         if not segmented:  # no coloured surface here: a small window moves with the point
             window = max(1.0, 1.5 * self.scale)
             mask = (np.abs(xs - anchor[0]) <= window) & (np.abs(ys - anchor[1]) <= window)
-        points = np.column_stack([xs[mask], ys[mask]]).astype(np.float32)
+        # Inside samples keep a pixel's distance from the boundary and the ring starts a
+        # pixel outside it, so the blurred edge pulls neither way.
+        core = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 if segmented else mask
+        if core.sum() < 12:
+            core = mask
+        points = np.column_stack([xs[core], ys[core]]).astype(np.float32)
         if len(points) > 400:  # a regular subsample is as good for the fit and cheaper
             points = points[:: int(np.ceil(len(points) / 400))]
         band = max(2, int(round(self.scale)))
@@ -319,10 +325,12 @@ class FlowTracker:
         return transform, inliers / len(source)
 
     def _likelihood(self, lab: np.ndarray, seed: np.ndarray) -> np.ndarray:
-        """Soft "has the segment's colour" map: 1 within the tolerance, 0 at twice it,
+        """Soft "has the segment's colour" map: 1 within the tolerance, 0 at 1.5 times it,
         slightly blurred so alignment scores vary smoothly below a pixel."""
         distance = np.linalg.norm(lab - seed, axis=2)
-        like = np.clip(2.0 - distance / self.colour_tolerance, 0.0, 1.0).astype(np.float32)
+        # 1 up to the tolerance, 0 from 1.5 times it: an adjacent face of the same object
+        # (the same hue, other shading) must not count as the segment's colour.
+        like = np.clip(3.0 - 2.0 * distance / self.colour_tolerance, 0.0, 1.0).astype(np.float32)
         return cv2.GaussianBlur(like, (0, 0), max(0.5, 0.35 * self.scale))
 
     def _align(self, support: _Support, guesses: list[np.ndarray], like: np.ndarray) -> np.ndarray:
@@ -373,7 +381,9 @@ class FlowTracker:
                 angles = np.arange(-angle_span, angle_span + 1) * angle_step
                 grid = np.array(np.meshgrid(angles, offsets, offsets, indexing="ij")).reshape(3, -1).T
                 candidates = centre + grid
-                values = scores(candidates)
+                # On a plateau of equal fits (a face sliding along itself) keep the move
+                # closest to the flow's prediction.
+                values = scores(candidates) - 1e-4 * np.linalg.norm(candidates[:, 1:], axis=1) / self.scale
                 centre = candidates[int(np.argmax(values))]
                 score = float(values.max())
             if score > best_score:
