@@ -23,9 +23,11 @@ use rand_distr::StandardNormal;
 use std::cmp::Ordering;
 
 /// Most values one `ask` may produce (`M·H·A`): keeps a typo from exhausting memory.
-pub const MAX_ACTION_VALUES: usize = 1 << 26;
+pub const MAX_ACTION_VALUES: usize = 1 << 24;
 /// Largest search dimension allowed with a full covariance (the factor is `D×D`).
 pub const MAX_FULL_DIM: usize = 2048;
+/// Longest horizon coloured noise supports (its inverse DFT is `O(H²)` per sample).
+pub const MAX_NOISE_HORIZON: usize = 1024;
 /// Largest magnitude of a bound, `init_std` or `min_std`: squares and ranges stay finite.
 pub const MAX_MAGNITUDE: f64 = 1e150;
 
@@ -123,12 +125,7 @@ impl CemConfig {
     }
 
     pub fn validate(&self) -> CoreResult<()> {
-        if self.action_dim < 1 {
-            return Err(CoreError::value("action_dim", "must be >= 1, got 0"));
-        }
-        if self.horizon < 1 {
-            return Err(CoreError::value("horizon", "must be >= 1, got 0"));
-        }
+        check_dims(self.action_dim, self.horizon)?;
         check_bound_vec("low", &self.low, self.action_dim)?;
         check_bound_vec("high", &self.high, self.action_dim)?;
         if let Some(a) = (0..self.action_dim).find(|&a| self.low[a] > self.high[a]) {
@@ -140,13 +137,6 @@ impl CemConfig {
         check_counts(self.samples, self.elites)?;
         if self.iterations < 1 {
             return Err(CoreError::value("iterations", "must be >= 1, got 0"));
-        }
-        let values = self.horizon.checked_mul(self.action_dim);
-        if values.is_none_or(|v| v > MAX_ACTION_VALUES) {
-            return Err(CoreError::value(
-                "horizon",
-                format!("horizon·action_dim exceeds {MAX_ACTION_VALUES}"),
-            ));
         }
         check_population_size(self.samples, self.horizon * self.action_dim)?;
         if self.covariance == CovarianceKind::Full && self.dim() > MAX_FULL_DIM {
@@ -190,6 +180,12 @@ impl CemConfig {
                 "coloured noise correlates steps of the horizon; it needs tie_actions=False",
             ));
         }
+        if self.noise_beta > 0.0 && self.horizon > MAX_NOISE_HORIZON {
+            return Err(CoreError::value(
+                "noise_beta",
+                format!("coloured noise supports horizon <= {MAX_NOISE_HORIZON}, got {}", self.horizon),
+            ));
+        }
         if !(0.0..=1.0).contains(&self.keep_elites) {
             return Err(CoreError::value(
                 "keep_elites",
@@ -210,6 +206,29 @@ impl CemConfig {
         }
         Ok(())
     }
+}
+
+/// `action_dim` and `horizon` in range (checked first: other arguments are sized by them).
+pub fn check_dims(action_dim: usize, horizon: usize) -> CoreResult<()> {
+    if action_dim < 1 {
+        return Err(CoreError::value("action_dim", "must be >= 1, got 0"));
+    }
+    if action_dim > MAX_ACTION_VALUES {
+        return Err(CoreError::value(
+            "action_dim",
+            format!("must be <= {MAX_ACTION_VALUES}, got {action_dim}"),
+        ));
+    }
+    if horizon < 1 {
+        return Err(CoreError::value("horizon", "must be >= 1, got 0"));
+    }
+    if horizon.checked_mul(action_dim).is_none_or(|v| v > MAX_ACTION_VALUES) {
+        return Err(CoreError::value(
+            "horizon",
+            format!("horizon·action_dim exceeds {MAX_ACTION_VALUES}"),
+        ));
+    }
+    Ok(())
 }
 
 fn check_bound_vec(arg: &'static str, v: &[f64], action_dim: usize) -> CoreResult<()> {
@@ -653,15 +672,17 @@ impl CemPlanner {
                 }
             }
             Spread::Full { cov, chol, chol_is_exact } => {
-                let mut fit = DMatrix::zeros(d, d);
-                let mut dev = DVector::zeros(d);
-                for r in &elite_rows {
-                    for i in 0..d {
-                        dev[i] = r[i] - fit_mean[i];
+                // Lower triangle summed once and mirrored, so the matrix is exactly symmetric.
+                let devs: Vec<f64> =
+                    elite_rows.iter().flat_map(|r| (0..d).map(|i| r[i] - fit_mean[i])).collect();
+                for i in 0..d {
+                    for j in 0..=i {
+                        let fit = devs.chunks(d).map(|e| e[i] * e[j]).sum::<f64>() / k as f64;
+                        let v = alpha * cov[(i, j)] + (1.0 - alpha) * fit;
+                        cov[(i, j)] = v;
+                        cov[(j, i)] = v;
                     }
-                    fit.ger(1.0 / k as f64, &dev, &dev, 1.0);
                 }
-                *cov = &*cov * alpha + fit * (1.0 - alpha);
                 for i in 0..d {
                     cov[(i, i)] = cov[(i, i)].max(min_var);
                 }
@@ -856,6 +877,8 @@ mod tests {
         let base = cfg(2, 3);
         let cases: Vec<(&str, Box<dyn Fn(&mut CemConfig)>)> = vec![
             ("action_dim", Box::new(|c| c.action_dim = 0)),
+            ("action_dim", Box::new(|c| c.action_dim = usize::MAX)),
+            ("horizon", Box::new(|c| c.horizon = usize::MAX / 2)),
             ("horizon", Box::new(|c| c.horizon = 0)),
             ("low", Box::new(|c| c.low = vec![0.0])),
             ("high", Box::new(|c| c.high[1] = f64::NAN)),
@@ -867,6 +890,12 @@ mod tests {
             ("init_std", Box::new(|c| c.init_std = Some(vec![-1.0, 1.0]))),
             ("min_std", Box::new(|c| c.min_std = f64::INFINITY)),
             ("noise_beta", Box::new(|c| c.noise_beta = 1.0)),
+            ("noise_beta", Box::new(|c| {
+                c.tie_actions = false;
+                c.covariance = CovarianceKind::Diag;
+                c.horizon = MAX_NOISE_HORIZON + 1;
+                c.noise_beta = 1.0;
+            })),
             ("keep_elites", Box::new(|c| c.keep_elites = 1.5)),
             ("population_decay", Box::new(|c| c.population_decay = 0.0)),
             ("momentum", Box::new(|c| c.momentum = 1.0)),

@@ -1,14 +1,11 @@
 //! Python binding of the CEM planner (`vfmpc.CEMPlanner`): argument conversion with errors
 //! that name the argument, GIL release around the Rust work, and `plan`, the loop that calls
 //! a Python objective between rounds.
-use crate::cem::{CemConfig, CemPlanner, CovarianceKind};
+use crate::cem::{check_dims, CemConfig, CemPlanner, CovarianceKind};
 use crate::error::CoreError;
-use crate::py_common::to_pyerr;
+use crate::py_common::{f64_values, run_detached, to_pyerr};
 use numpy::ndarray::{Array2, Array3};
-use numpy::{
-    IntoPyArray, PyArray1, PyArray2, PyArray3, PyArrayDescrMethods, PyArrayMethods, PyUntypedArray,
-    PyUntypedArrayMethods,
-};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyInt, PyTuple};
@@ -103,37 +100,16 @@ fn init_std_arg(obj: Option<&Bound<'_, PyAny>>, action_dim: usize) -> PyResult<O
     }
 }
 
-/// Scores as f64: a 1-D numpy array of a real dtype, or a sequence of numbers.
+/// Scores as f64: a 1-D array-like of real numbers (float or int dtype).
 fn scores_arg(obj: &Bound<'_, PyAny>, arg: &'static str) -> PyResult<Vec<f64>> {
-    if let Ok(arr) = obj.cast::<PyUntypedArray>() {
-        if arr.ndim() != 1 {
-            return Err(to_pyerr(CoreError::value(
-                arg,
-                format!("expected a 1-D array of scores, got shape {:?}", arr.shape()),
-            )));
-        }
-        let dtype = arr.dtype();
-        if !matches!(dtype.kind(), b'f' | b'i' | b'u') {
-            return Err(to_pyerr(CoreError::type_(
-                arg,
-                format!("expected a real numeric dtype (float32/float64), got {dtype}"),
-            )));
-        }
-        let as_f64 = obj.call_method1("astype", ("float64",))?;
-        let as_f64 = as_f64.cast::<PyArray1<f64>>()?;
-        return Ok(as_f64.to_vec()?);
+    let (values, shape) = f64_values(obj, arg)?;
+    if shape.len() != 1 {
+        return Err(to_pyerr(CoreError::value(
+            arg,
+            format!("expected a 1-D array of scores, got shape {shape:?}"),
+        )));
     }
-    if obj.is_instance_of::<pyo3::types::PyString>() {
-        return Err(to_pyerr(CoreError::type_(arg, "expected scores, got str")));
-    }
-    obj.extract::<Vec<Float>>()
-        .map(|v| v.into_iter().map(|f| f.0).collect())
-        .map_err(|e| {
-            to_pyerr(CoreError::type_(
-                arg,
-                format!("expected a 1-D float array or a sequence of numbers ({e})"),
-            ))
-        })
+    Ok(values)
 }
 
 /// Cross-entropy-method planner over action sequences (see the class stub in
@@ -158,7 +134,7 @@ impl PyCemPlanner {
         elites: Option<usize>,
     ) -> PyResult<Bound<'py, PyArray3<f32>>> {
         let inner = &mut self.inner;
-        let flat = py.detach(|| inner.ask(samples, elites)).map_err(to_pyerr)?;
+        let flat = run_detached(py, || inner.ask(samples, elites))?;
         let (h, a) = (self.inner.config().horizon, self.inner.config().action_dim);
         let m = flat.len() / (h * a);
         Ok(Array3::from_shape_vec((m, h, a), flat).expect("ask returns M·H·A values").into_pyarray(py))
@@ -166,7 +142,7 @@ impl PyCemPlanner {
 
     fn tell_vec(&mut self, py: Python<'_>, scores: Vec<f64>, elites: Option<usize>) -> PyResult<()> {
         let inner = &mut self.inner;
-        py.detach(|| inner.tell(&scores, elites)).map_err(to_pyerr)
+        run_detached(py, || inner.tell(&scores, elites))
     }
 }
 
@@ -200,6 +176,8 @@ impl PyCemPlanner {
     ) -> PyResult<Self> {
         let action_dim = count(action_dim, "action_dim")?;
         let horizon = count(horizon, "horizon")?;
+        // before anything is sized by them
+        check_dims(action_dim, horizon).map_err(to_pyerr)?;
         let bound = |obj: Option<&Bound<'_, PyAny>>, arg, default: f64| match obj {
             Some(o) if !o.is_none() => float_list(o, arg),
             _ => Ok(vec![default; action_dim]),

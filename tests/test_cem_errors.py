@@ -51,6 +51,10 @@ GOOD = dict(action_dim=2, horizon=3, low=[-1, -1], high=[1, 1], samples=40, elit
         (dict(noise_beta=-1.0), ValueError, "noise_beta"),
         (dict(noise_beta=1.0), ValueError, "noise_beta"),  # tied actions: no horizon to colour
         (dict(noise_beta=float("nan"), tie_actions=False), ValueError, "noise_beta"),
+        (dict(noise_beta=1.0, tie_actions=False, horizon=10**6, samples=1, elites=1,
+              covariance="diag"), ValueError,
+         "noise_beta"),
+        (dict(horizon=2**22, samples=3, elites=1, covariance="diag"), ValueError, "samples"),
         (dict(keep_elites=-0.1), ValueError, "keep_elites"),
         (dict(keep_elites=1.5), ValueError, "keep_elites"),
         (dict(population_decay=0.0), ValueError, "population_decay"),
@@ -98,7 +102,7 @@ def test_tell_before_ask_and_twice():
         (np.zeros(41), ValueError),
         (np.zeros((40, 1)), ValueError),
         (np.array(1.0), ValueError),  # 0-d array
-        (np.float64(1.0), TypeError),  # a scalar, not a sequence
+        (np.float64(1.0), ValueError),  # a scalar: not 1-D
         (np.array(["a"] * 40), TypeError),
         (np.zeros(40, dtype=np.complex128), TypeError),
         (np.zeros(40, dtype=bool), TypeError),
@@ -106,7 +110,7 @@ def test_tell_before_ask_and_twice():
         ("scores", TypeError),
         (None, TypeError),
         ([1.0, "x"] + [0.0] * 38, TypeError),
-        (3.5, TypeError),
+        (3.5, ValueError),
     ],
 )
 def test_tell_bad_scores(scores, error):
@@ -241,3 +245,76 @@ def test_random_arguments_give_results_or_clean_errors(
         else:
             assert best is not None and not math.isnan(best[1])
         p.shift()
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    action_dim=st.integers(min_value=1, max_value=3),
+    horizon=st.integers(min_value=1, max_value=7),
+    samples=st.integers(min_value=1, max_value=30),
+    elite_frac=st.floats(min_value=0.0, max_value=1.0),
+    tie_actions=st.booleans(),
+    covariance=st.sampled_from(["full", "diag"]),
+    init_std=st.one_of(st.none(), st.floats(min_value=0.0, max_value=1e3)),
+    min_std=st.floats(min_value=0.0, max_value=2.0),
+    noise_beta=st.floats(min_value=0.0, max_value=4.0),
+    keep_elites=st.floats(min_value=0.0, max_value=1.0),
+    population_decay=st.floats(min_value=1e-3, max_value=1.0),
+    momentum=st.floats(min_value=0.0, max_value=0.999),
+    ops=st.lists(st.sampled_from(["round", "round", "round", "shift", "reset", "plan", "nan",
+                                  "inf", "ask2"]), max_size=8),
+    seed=st.integers(min_value=0, max_value=2**64 - 1),
+)
+def test_random_valid_sessions_keep_the_invariants(
+    action_dim, horizon, samples, elite_frac, tie_actions, covariance, init_std, min_std,
+    noise_beta, keep_elites, population_decay, momentum, ops, seed,
+):
+    elites = max(1, round(elite_frac * samples))
+    rng = np.random.default_rng(seed % 2**32)
+    low = rng.uniform(-2, 1, size=action_dim)
+    high = low + rng.choice([0.0, 0.01, 1.0, 3.0], size=action_dim)
+    p = CEMPlanner(action_dim=action_dim, horizon=horizon, low=low, high=high, samples=samples,
+                   elites=elites, tie_actions=tie_actions, seed=seed, covariance=covariance,
+                   init_std=init_std, min_std=min_std,
+                   noise_beta=0.0 if tie_actions else noise_beta, keep_elites=keep_elites,
+                   population_decay=population_decay, momentum=momentum)
+
+    def check(actions):
+        assert actions.dtype == np.float32 and actions.shape[1:] == (horizon, action_dim)
+        assert 1 <= len(actions) <= samples
+        assert np.all(actions >= low.astype(np.float32)) and np.all(actions <= high.astype(np.float32))
+        if tie_actions:
+            assert np.all(actions == actions[:, :1])
+
+    def objective(actions):
+        check(actions)
+        return rng.normal(size=len(actions))
+
+    for op in ops:
+        if op == "shift":
+            p.shift()
+        elif op == "reset":
+            p.reset(seed=None if rng.random() < 0.5 else int(rng.integers(0, 2**31)))
+        elif op == "plan":
+            best, score = p.plan(objective, iterations=2)
+            assert best.shape == (horizon, action_dim) and not np.isnan(score)
+        else:
+            actions = p.ask()
+            if op == "ask2":
+                actions = p.ask()
+            check(actions)
+            scores = rng.normal(size=len(actions))
+            if op == "nan":
+                scores[rng.random(len(scores)) < 0.7] = np.nan
+            if op == "inf":
+                scores[0] = np.inf
+                scores[-1] = -np.inf
+            p.tell(scores)
+            best = p.best()
+            if best is not None:
+                assert not np.isnan(best[1])
+                assert np.all(best[0] >= low.astype(np.float32)) and np.all(best[0] <= high.astype(np.float32))
+        assert np.all(np.isfinite(p.mean)) and np.all(np.isfinite(p.covariance))
+        assert np.all(p.std >= np.float32(min_std) * (1 - 1e-6))
+        cov = p.covariance
+        np.testing.assert_allclose(cov, cov.T)

@@ -102,7 +102,9 @@ class CEMPlanner:
     A full covariance needs ``elites`` well above ``dim``; with many untied steps, or with
     optima on the bounds, ``"diag"`` converges more reliably.
 
-    Arguments (all validated; bad values raise ValueError/TypeError naming the argument):
+    Arguments (all validated; bad values raise ValueError/TypeError naming the argument;
+    size limits: ``M*H*A <= 2**24`` per ask, ``dim <= 2048`` for a full covariance, ``H <=
+    1024`` with coloured noise, bounds/std magnitudes ``<= 1e150``):
 
     - ``action_dim`` (A), ``horizon`` (H): ints >= 1.
     - ``low``, ``high``: per-action bounds, length A, finite, ``low <= high``; default
