@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-__all__ = ["draw_markers", "heatmap", "episode_frames", "write_episode_gif", "contact_sheet", "write_gif"]
+__all__ = ["draw_markers", "heatmap", "zoomed_heatmap", "episode_frames", "write_episode_gif", "contact_sheet", "write_gif"]
 
 RED = (230, 30, 30)
 GREEN = (40, 210, 60)
@@ -87,6 +87,34 @@ def heatmap(probability: np.ndarray, size: int, background: np.ndarray | None = 
     return np.clip(alpha * colours + (1 - alpha) * back * 0.6, 0, 255).astype(np.uint8)
 
 
+def zoomed_heatmap(
+    probability: np.ndarray,
+    background: np.ndarray,
+    image_size: int,
+    pixels: np.ndarray,
+    goals: np.ndarray | None,
+    panel: int,
+    half: int = 10,
+) -> np.ndarray:
+    """The designated-pixel distribution over a ``2*half``-pixel window around the pixels and
+    their goals (the mass of a 64x64 map sits in a few pixels), with the plan's start pixels
+    (red) and goals (green)."""
+    points = np.asarray(pixels, np.float64).reshape(-1, 2)
+    if goals is not None:
+        points = np.vstack([points, np.asarray(goals, np.float64).reshape(-1, 2)])
+    centre = np.clip(np.round(points.mean(0)).astype(int), half, image_size - half)
+    r0, c0 = centre - half
+    window = (slice(r0, r0 + 2 * half), slice(c0, c0 + 2 * half))
+    prob = np.asarray(probability)
+    prob = prob[:, window[0], window[1]] if prob.ndim == 3 else prob[window]
+    back = np.asarray(background)[window[0], window[1]]
+    image = heatmap(prob, panel, back)
+    offset = np.array([r0, c0], np.float64)
+    return draw_markers(
+        image, 2 * half, truth=np.asarray(pixels) - offset, goals=None if goals is None else np.asarray(goals) - offset
+    )
+
+
 def _label(panel: np.ndarray, text: str) -> np.ndarray:
     bar = np.full((16, panel.shape[1], 3), 24, np.uint8)
     cv2.putText(bar, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (235, 235, 235), 1, cv2.LINE_AA)
@@ -113,10 +141,10 @@ def episode_frames(trace: Any, image_size: int, goals: np.ndarray | None = None,
         if has_heat:
             if plan is not None and plan.probability is not None:
                 back = plan.predicted_images[-1] if plan.predicted_images is not None else frame
-                image = draw_markers(heatmap(plan.probability, panel, back), image_size, goals=goals)
+                image = zoomed_heatmap(plan.probability, back, image_size, plan.pixels, goals, panel)
             else:
                 image = np.zeros((panel, panel, 3), np.uint8)
-            panels.append(_label(image, "P(pixel) at t+H"))
+            panels.append(_label(image, "P(pixel), t+H, zoom"))
         frames.append(np.hstack(panels))
     return frames
 
