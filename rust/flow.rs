@@ -265,7 +265,12 @@ pub struct Geometry {
 }
 
 impl Geometry {
-    fn new(samples: usize, steps: usize, k: usize, height: usize, width: usize, arg: &'static str) -> CoreResult<Self> {
+    /// `arg`: the argument holding k and H; `image_arg`: the one holding h and w.
+    fn new(
+        [samples, steps, k, height, width]: [usize; 5],
+        arg: &'static str,
+        image_arg: &'static str,
+    ) -> CoreResult<Self> {
         if k % 2 == 0 {
             return Err(CoreError::value(arg, format!("kernel size k must be odd, got {k}")));
         }
@@ -273,7 +278,7 @@ impl Geometry {
             return Err(CoreError::value(arg, "horizon H must be at least 1"));
         }
         if height == 0 || width == 0 {
-            return Err(CoreError::value(arg, format!("image size must be positive, got {height}x{width}")));
+            return Err(CoreError::value(image_arg, format!("image size must be positive, got {height}x{width}")));
         }
         Ok(Geometry { samples, steps, k, height, width })
     }
@@ -412,7 +417,7 @@ impl<'a> CdnaFlow<'a> {
                 ),
             ));
         }
-        let geo = Geometry::new(m, steps, kh, height, width, "kernels")?;
+        let geo = Geometry::new([m, steps, kh, height, width], "kernels", "masks")?;
         if any_non_finite(kernels) {
             return Err(CoreError::value("kernels", "contains NaN or inf"));
         }
@@ -586,7 +591,7 @@ impl<'a> DenseFlow<'a> {
         check_len("flows", flows, shape)?;
         let [m, steps, height, width, kh, kw] = shape[..] else { unreachable!() };
         check_square("flows", kh, kw)?;
-        Ok(DenseFlow { flows, geo: Geometry::new(m, steps, kh, height, width, "flows")? })
+        Ok(DenseFlow { flows, geo: Geometry::new([m, steps, kh, height, width], "flows", "flows")? })
     }
 
     /// Offset of `flows[m, t, y, x]`.
