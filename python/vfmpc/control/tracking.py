@@ -162,7 +162,7 @@ class _Support:
     """The pixels that move with one designated point (first-frame (x, y) coordinates)."""
 
     points: np.ndarray  # [N, 2] float32 (x, y) at tracker resolution
-    colours: np.ndarray  # [N, 3] Lab colour of each point in the first frame
+    colours: np.ndarray  # [N, 3] Lab colour of each point in the first frame (diagnostics)
     anchor: np.ndarray  # [2] (x, y) of the designated point in the first frame
     transform: np.ndarray  # 2x3 first frame -> latest frame
     segmented: bool  # a colour segment (True) or a plain window (False)
@@ -272,7 +272,7 @@ class FlowTracker:
         near = (xs - anchor[0]) ** 2 + (ys - anchor[1]) ** 2 <= radius**2
         offsets = np.array([[dx, dy] for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.float64) * max(1.0, self.scale / 2)
         seed = np.median(_sample(lab, anchor[None] + offsets), axis=0)
-        similar = (np.linalg.norm(lab - seed, axis=2) <= self.colour_tolerance) & near
+        similar = (self._colour_map(lab, seed) >= 1.0) & near
         _, labels = cv2.connectedComponents(similar.astype(np.uint8), connectivity=4)
         # The component that covers most of a small disk around the anchor (robust to the
         # anchor lying on a shading edge).
@@ -310,13 +310,13 @@ class FlowTracker:
         forward: np.ndarray,
         backward: np.ndarray,
         origin: np.ndarray,
-        lab: np.ndarray,
+        colour: np.ndarray,
     ) -> tuple[np.ndarray | None, float]:
         """Rigid transform taking ``source`` points to where the flow (computed on a crop
         whose top-left corner is ``origin``) sends them, over the consistent samples;
         returns (2x3 or None, share of samples used)."""
         moved = source + _sample(forward, source - origin)
-        keep = np.linalg.norm(_sample(lab, moved) - support.colours, axis=1) <= self.colour_tolerance
+        keep = _sample(colour, moved)[:, 0] > 0.5
         back = moved + _sample(backward, moved - origin)
         keep &= np.linalg.norm(back - source, axis=1) <= self.fb_threshold * self.scale
         if keep.sum() < 3:
@@ -324,14 +324,25 @@ class FlowTracker:
         transform, inliers = self._rigid(source[keep], moved[keep], support.segmented)
         return transform, inliers / len(source)
 
-    def _likelihood(self, lab: np.ndarray, seed: np.ndarray) -> np.ndarray:
-        """Soft "has the segment's colour" map: 1 within the tolerance, 0 at 1.5 times it,
-        slightly blurred so alignment scores vary smoothly below a pixel."""
+    def _colour_map(self, lab: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        """float32 [h, w] in [0, 1]: 1 up to ``colour_tolerance`` (Lab) from ``seed``, 0 from
+        1.5 times it, so an adjacent face of the same object (the same hue, other shading)
+        does not count as the segment's colour."""
         distance = np.linalg.norm(lab - seed, axis=2)
-        # 1 up to the tolerance, 0 from 1.5 times it: an adjacent face of the same object
-        # (the same hue, other shading) must not count as the segment's colour.
-        like = np.clip(3.0 - 2.0 * distance / self.colour_tolerance, 0.0, 1.0).astype(np.float32)
-        return cv2.GaussianBlur(like, (0, 0), max(0.5, 0.35 * self.scale))
+        return np.clip(3.0 - 2.0 * distance / self.colour_tolerance, 0.0, 1.0).astype(np.float32)
+
+    def _likelihood(self, colour: np.ndarray) -> np.ndarray:
+        """The colour map slightly blurred, so alignment scores vary smoothly below a pixel."""
+        return cv2.GaussianBlur(colour, (0, 0), max(0.5, 0.35 * self.scale))
+
+    def _adapt_seed(self, support: _Support, transform: np.ndarray, lab: np.ndarray) -> None:
+        """Follow slow changes of the face's colour (it turns under the lights): move the
+        seed halfway to the median colour where the predicted face lies, over the samples
+        still close to the seed."""
+        now = _sample(lab, _apply(transform, support.points))
+        close = np.linalg.norm(now - support.seed, axis=1) <= 2.0 * self.colour_tolerance
+        if close.mean() >= 0.3:
+            support.seed = (0.5 * support.seed + 0.5 * np.median(now[close], axis=0)).astype(np.float32)
 
     def _align(self, support: _Support, guesses: list[np.ndarray], like: np.ndarray) -> np.ndarray:
         """Re-register the first frame's segment in the current frame: the rigid transform,
@@ -443,11 +454,12 @@ class FlowTracker:
         pixels = np.empty((len(self._supports), 2))
         for i, support in enumerate(self._supports):
             current = _apply(support.transform, support.points)
-            step, _ = self._fit(support, current, forward, backward, origin, lab)
+            step, _ = self._fit(support, current, forward, backward, origin, self._colour_map(lab, support.seed))
             chained = support.transform if step is None else _compose(step, support.transform)
             chosen = chained
             if self.reregister and support.segmented:
-                like = self._likelihood(lab, support.seed)
+                self._adapt_seed(support, chained, lab)
+                like = self._likelihood(self._colour_map(lab, support.seed))
                 chosen = self._align(support, [chained, support.transform], like)
             all_direct &= chosen is not chained
             support.transform = chosen

@@ -210,12 +210,14 @@ def run_episode(
         trace.tracked.append(start.copy())
     truth, tracked = start, start
     errors: list[float] = []
+    actions: list[list[float]] = []
     distances = [float(np.linalg.norm(start - goals, axis=1).mean())]
     truncated = False
     tic = time.perf_counter()
     try:
         for _ in range(steps):
             action = controller.act(env, obs)
+            actions.append([round(float(a), 6) for a in action])
             obs, _, terminated, truncated, info = env.step(action)
             truth = ground_truth_pixels(env, task.designated, size)
             tracked = measure.update(measure.capture(env, obs))
@@ -239,6 +241,8 @@ def run_episode(
         "final_flow": float(np.linalg.norm(tracked - goals, axis=1).mean()),
         "tracking_error_final": float(np.linalg.norm(tracked - truth, axis=1).mean()),
         "tracking_error_max": max(errors) if errors else 0.0,
+        "tracking_error_per_step": errors,
+        "actions": actions,
         "distance_per_step": distances,
         "steps": len(distances) - 1,
         "truncated": bool(truncated),
