@@ -13,14 +13,10 @@ fn planner(tie_actions: bool, covariance: CovarianceKind, samples: usize) -> Cem
     CemPlanner::new(cfg).expect("valid bench configuration")
 }
 
-/// Scores a round with a quadratic around a fixed target; the planner state is put back to
-/// its start each round (via `reset`) so every iteration measures the same work.
-fn round(p: &mut CemPlanner, scores: &mut Vec<f64>) {
-    let actions = p.ask(None, None).expect("ask");
-    scores.clear();
-    scores.extend(actions.chunks(6).map(|s| -s.iter().map(|&v| (v as f64 - 0.3).powi(2)).sum::<f64>()));
-    p.tell(scores, None).expect("tell");
-    black_box(p.best());
+/// Fixed scores (a permutation, so selection does real work): the cost of a round does not
+/// depend on the values, so the bench times ask + tell alone, not an objective.
+fn scores(samples: usize) -> Vec<f64> {
+    (0..samples).map(|i| ((i * 7919) % samples) as f64).collect()
 }
 
 fn bench_cem(c: &mut Criterion) {
@@ -30,11 +26,11 @@ fn bench_cem(c: &mut Criterion) {
             for covariance in [CovarianceKind::Full, CovarianceKind::Diag] {
                 let id = BenchmarkId::new(format!("{tie_name}_{}", covariance.name()), format!("M{samples}"));
                 let mut p = planner(tie, covariance, samples);
-                let mut scores = Vec::with_capacity(samples);
+                let scores = scores(samples);
                 group.bench_function(id, |b| {
                     b.iter(|| {
-                        round(&mut p, &mut scores);
-                        p.reset(None);
+                        black_box(p.ask(None, None).expect("ask"));
+                        p.tell(black_box(&scores), None).expect("tell");
                     })
                 });
             }
