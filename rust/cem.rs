@@ -944,6 +944,34 @@ mod tests {
     }
 
     #[test]
+    fn kept_elites_lead_the_next_population() {
+        let mut c = cfg(1, 2);
+        c.tie_actions = false;
+        c.keep_elites = 0.5;
+        let mut p = CemPlanner::new(c).unwrap();
+        p.ask(Some(8), Some(4)).unwrap();
+        let rows = p.pending_samples().unwrap().to_vec();
+        p.tell(&[0.0, 7.0, 1.0, 6.0, 2.0, 5.0, 3.0, 4.0], None).unwrap();
+        assert_eq!(p.kept_count(), 2);
+        p.ask(Some(8), Some(4)).unwrap();
+        let next = p.pending_samples().unwrap();
+        assert_eq!(&next[..2], &rows[2..4]); // sample 1 (score 7)
+        assert_eq!(&next[2..4], &rows[6..8]); // sample 3 (score 6)
+    }
+
+    #[test]
+    fn momentum_blends_old_and_fitted_mean() {
+        let mut c = cfg(1, 1);
+        c.momentum = 0.25;
+        let mut p = CemPlanner::new(c).unwrap();
+        p.ask(Some(4), Some(2)).unwrap();
+        let rows = p.pending_samples().unwrap().to_vec();
+        p.tell(&[1.0, 0.0, 3.0, 2.0], None).unwrap();
+        let fit = (rows[2] + rows[3]) / 2.0;
+        assert!((p.mean[0] - 0.75 * fit).abs() < 1e-12); // old mean 0
+    }
+
+    #[test]
     fn population_decays_to_twice_the_elites() {
         let mut c = cfg(1, 1);
         c.population_decay = 0.5;

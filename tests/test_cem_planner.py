@@ -432,9 +432,12 @@ def test_plan_propagates_objective_errors():
         p.plan(lambda a: None)
     with pytest.raises(TypeError, match="objective"):
         p.plan(42)
-    # lists and float32 scores are accepted
+    # lists, float32 arrays and torch tensors are accepted
     p.plan(lambda a: [0.0] * len(a), iterations=1)
     p.plan(lambda a: np.zeros(len(a), dtype=np.float32), iterations=1)
+    import torch  # a project dependency: the video model returns tensors
+    actions, score = p.plan(lambda a: -torch.from_numpy(a).square().sum(dim=(1, 2)), iterations=2)
+    assert np.isfinite(score)
 
 
 def test_ask_tell_accessors():
