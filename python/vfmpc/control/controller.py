@@ -94,12 +94,15 @@ class CEMSchedule:
     replan_samples: int = 20
     tie_actions: bool = True
     warm_start: bool = True
+    keep_elites: float = 0.0  # iCEM: share of elites carried into the next round/step (0: paper)
 
     def __post_init__(self) -> None:
         for name in ("horizon", "first_iterations", "first_samples", "elites", "replan_iterations", "replan_samples"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name}: expected a positive int, got {value!r}")
+        if not 0.0 <= self.keep_elites <= 1.0:
+            raise ValueError(f"keep_elites: expected a share in [0, 1], got {self.keep_elites!r}")
         if self.elites > min(self.first_samples, self.replan_samples):
             raise ValueError(
                 f"elites: {self.elites} exceeds the samples per iteration "
@@ -137,6 +140,7 @@ class CEMController(Controller):
             iterations=s.first_iterations,
             tie_actions=s.tie_actions,
             seed=self.seed,
+            keep_elites=s.keep_elites,
         )
 
     def reset(self, env, obs, pixels, goals, tracker=None) -> None:

@@ -45,9 +45,10 @@ METHODS = ("initial", "random", "move_to_goal", "servo", "visual_mpc", "oracle_m
 _TRACKED = ("servo", "visual_mpc")
 _INT_OPTIONS = {n for n in CEMSchedule.__dataclass_fields__ if CEMSchedule.__dataclass_fields__[n].type == "int"}
 _BOOL_OPTIONS = {"tie_actions", "warm_start"}
+_FLOAT_OPTIONS = {"goal_sigma", "eps", "keep_elites"}
 _METHOD_OPTIONS = {
-    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps"} | _INT_OPTIONS | _BOOL_OPTIONS,
-    "oracle_mpc": _INT_OPTIONS | _BOOL_OPTIONS,
+    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites"} | _INT_OPTIONS | _BOOL_OPTIONS,
+    "oracle_mpc": {"keep_elites"} | _INT_OPTIONS | _BOOL_OPTIONS,
     "servo": {"tracker"},
 }
 
@@ -80,7 +81,7 @@ def _parse_option(kind: str, key: str, value: str) -> Any:
             if value.lower() not in ("true", "false", "1", "0"):
                 raise ValueError
             return value.lower() in ("true", "1")
-        if key in ("goal_sigma", "eps"):
+        if key in _FLOAT_OPTIONS:
             return float(value)
     except ValueError:
         raise ValueError(f"methods: {kind}[{key}={value}]: bad value") from None
