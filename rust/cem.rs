@@ -238,7 +238,7 @@ fn check_bound_vec(arg: &'static str, v: &[f64], action_dim: usize) -> CoreResul
             format!("expected action_dim = {action_dim} values, got {}", v.len()),
         ));
     }
-    if let Some(x) = v.iter().find(|x| !(x.abs() <= MAX_MAGNITUDE)) {
+    if let Some(x) = v.iter().find(|x| x.is_nan() || x.abs() > MAX_MAGNITUDE) {
         return Err(CoreError::value(
             arg,
             format!("must be finite with magnitude <= {MAX_MAGNITUDE:e}, got {x}"),
@@ -875,7 +875,8 @@ mod tests {
     #[test]
     fn invalid_configs_name_their_argument() {
         let base = cfg(2, 3);
-        let cases: Vec<(&str, Box<dyn Fn(&mut CemConfig)>)> = vec![
+        type Edit = Box<dyn Fn(&mut CemConfig)>;
+        let cases: Vec<(&str, Edit)> = vec![
             ("action_dim", Box::new(|c| c.action_dim = 0)),
             ("action_dim", Box::new(|c| c.action_dim = usize::MAX)),
             ("horizon", Box::new(|c| c.horizon = usize::MAX / 2)),
