@@ -202,15 +202,13 @@ impl PrefetchQueue {
     /// Adds the cache lines holding `data`.
     #[inline(always)]
     fn push(&mut self, data: &[f32]) {
-        let start = data.as_ptr() as usize;
-        let end = start + std::mem::size_of_val(data);
-        let mut line = start & !63;
-        if self.lines.last() == Some(&line) {
-            line += 64;
-        }
-        while line < end {
-            self.lines.push(line);
-            line += 64;
+        let Some(last) = data.last() else { return };
+        let first_line = data.as_ptr() as usize & !63;
+        let last_line = last as *const f32 as usize & !63;
+        self.lines.push(first_line);
+        if last_line != first_line {
+            // Segments are rarely longer than two lines; the loop covers wide windows.
+            self.lines.extend((first_line + 64..=last_line).step_by(64));
         }
     }
 
@@ -285,8 +283,8 @@ impl Geometry {
     pub fn radius(&self) -> usize {
         self.k / 2
     }
-    fn scratch(&self, taps: usize, row: usize, acc: usize) -> Scratch {
-        let area = self.height * self.width;
+    /// Scratch for windows of at most `area` positions.
+    fn scratch(&self, area: usize, taps: usize, row: usize, acc: usize) -> Scratch {
         Scratch {
             cur: vec![ZERO; area],
             nxt: vec![ZERO; area],
@@ -296,6 +294,98 @@ impl Geometry {
             prefetch: PrefetchQueue::default(),
         }
     }
+}
+
+/// `dst[j][l] = src[starts[l] + offset + j]` for every lane `l < lanes` (the other lanes
+/// are left as they are); returns whether any value read is NaN or inf. `AVX2`: the
+/// caller runs with AVX2 enabled, so 8×8 blocks are moved with one register transpose
+/// instead of 64 scalar loads and stores.
+#[inline(always)]
+fn gather_transposed<const AVX2: bool>(
+    src: &[f32],
+    starts: &[usize; LANES],
+    lanes: usize,
+    offset: usize,
+    dst: &mut [Lanes],
+) -> bool {
+    let n = dst.len();
+    let mut bad = false;
+    let mut j = 0;
+    #[cfg(target_arch = "x86_64")]
+    if AVX2 && lanes > 0 {
+        // Whole 8-wide loads may read past the segment (never past `src`); only the
+        // first `count` values of a block are stored and checked.
+        let last = starts[..lanes].iter().max().copied().unwrap_or(0) + offset;
+        while j < n && last + j + 8 <= src.len() {
+            let count = (n - j).min(8);
+            // SAFETY: AVX2 is enabled in the caller; every load lies inside `src` (checked
+            // just above for the largest start) and `dst[j..j + count]` is in bounds.
+            bad |= unsafe { transpose_block(src, starts, lanes, offset + j, &mut dst[j..j + count]) };
+            j += 8;
+        }
+    }
+    if j < n {
+        for (l, &start) in starts.iter().enumerate().take(lanes) {
+            let seg = &src[start + offset + j..start + offset + n];
+            bad |= any_non_finite(seg);
+            for (d, &v) in dst[j..].iter_mut().zip(seg) {
+                d[l] = v;
+            }
+        }
+    }
+    bad
+}
+
+/// One 8 (lanes) × `dst.len()` (≤ 8) block of `gather_transposed`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn transpose_block(src: &[f32], starts: &[usize; LANES], lanes: usize, offset: usize, dst: &mut [Lanes]) -> bool {
+    use std::arch::x86_64::*;
+    let zero = _mm256_setzero_ps();
+    let mut r = [zero; LANES];
+    for l in 0..lanes {
+        r[l] = _mm256_loadu_ps(src.as_ptr().add(starts[l] + offset));
+    }
+    let exponent = _mm256_set1_epi32(0x7f80_0000);
+    let valid = _mm256_cmpgt_epi32(_mm256_set1_epi32(dst.len() as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+    let mut non_finite = _mm256_setzero_si256();
+    for v in &r[..lanes] {
+        let bits = _mm256_and_si256(_mm256_castps_si256(*v), exponent);
+        non_finite = _mm256_or_si256(non_finite, _mm256_cmpeq_epi32(bits, exponent));
+    }
+    let bad = _mm256_movemask_epi8(_mm256_and_si256(non_finite, valid)) != 0;
+    // 8×8 transpose: row l = lane l's values at x..x+8  ->  column j = all lanes at x+j.
+    let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+    let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+    let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+    let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+    let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+    let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+    let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+    let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+    let s0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+    let s1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+    let s2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+    let s3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+    let s4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+    let s5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+    let s6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+    let s7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+    let columns = [
+        _mm256_permute2f128_ps::<0x20>(s0, s4),
+        _mm256_permute2f128_ps::<0x20>(s1, s5),
+        _mm256_permute2f128_ps::<0x20>(s2, s6),
+        _mm256_permute2f128_ps::<0x20>(s3, s7),
+        _mm256_permute2f128_ps::<0x31>(s0, s4),
+        _mm256_permute2f128_ps::<0x31>(s1, s5),
+        _mm256_permute2f128_ps::<0x31>(s2, s6),
+        _mm256_permute2f128_ps::<0x31>(s3, s7),
+    ];
+    for (d, column) in dst.iter_mut().zip(columns) {
+        _mm256_storeu_ps(d.as_mut_ptr(), column);
+    }
+    bad
 }
 
 /// One step of one task: samples `first .. first + lanes`, step `t`, reading
@@ -313,7 +403,10 @@ pub struct Step {
 /// One flow operator over a horizon for a batch of samples (CDNA or dense).
 pub trait FlowOperator: Sync {
     fn geometry(&self) -> Geometry;
-    fn new_scratch(&self) -> Scratch;
+    /// Size of the per-position arrays (masks or flows), which decide whether to prefetch.
+    fn data_bytes(&self) -> usize;
+    /// Scratch for support windows of at most `max_area` positions.
+    fn new_scratch(&self, max_area: usize) -> Scratch;
     /// Queues the cache lines step `t` will read for these samples over `win_out`.
     fn queue_step_lines(&self, first: usize, lanes: usize, t: usize, win_out: Window, queue: &mut PrefetchQueue);
     /// The step itself; `FMA`: the caller is compiled for AVX2 + FMA.
@@ -442,9 +535,13 @@ impl FlowOperator for CdnaFlow<'_> {
         self.geo
     }
 
-    fn new_scratch(&self) -> Scratch {
+    fn data_bytes(&self) -> usize {
+        std::mem::size_of_val(self.masks)
+    }
+
+    fn new_scratch(&self, max_area: usize) -> Scratch {
         let c = self.channels;
-        self.geo.scratch(c * self.geo.k * self.geo.k, (c + 1) * self.geo.height * self.geo.width, c)
+        self.geo.scratch(max_area, c * self.geo.k * self.geo.k, (c + 1) * max_area, c)
     }
 
     fn queue_step_lines(&self, first: usize, lanes: usize, t: usize, win: Window, queue: &mut PrefetchQueue) {
@@ -469,18 +566,16 @@ impl FlowOperator for CdnaFlow<'_> {
         let (h, w) = (self.geo.height, self.geo.width);
         let Scratch { cur, nxt, taps, row, acc, prefetch } = s;
         let acc = &mut acc[..c_n];
-        // Kernels, transposed to taps[(i*k + j)*C + c][lane]; unused lanes stay zero.
+        // Kernels, transposed to taps[c*k*k + i*k + j][lane]; unused lanes stay zero.
         let taps = &mut taps[..kk * c_n];
-        taps.fill(ZERO);
-        for l in 0..lanes {
-            let (kbase, _) = self.offsets(first + l, t);
-            let src = &self.kernels[kbase..kbase + c_n * kk];
-            for c in 0..c_n {
-                for ij in 0..kk {
-                    taps[ij * c_n + c][l] = src[c * kk + ij];
-                }
-            }
+        if lanes < LANES {
+            taps.fill(ZERO);
         }
+        let mut kstarts = [0usize; LANES];
+        for (l, start) in kstarts.iter_mut().enumerate().take(lanes) {
+            *start = self.offsets(first + l, t).0;
+        }
+        gather_transposed::<FMA>(self.kernels, &kstarts, lanes, 0, taps); // checked finite in `new`
         let taps = &*taps;
         // Masks over the output window, transposed to mt[c*area + index][lane]. One tight
         // loop of independent row reads keeps many cache misses in flight at once.
@@ -490,19 +585,15 @@ impl FlowOperator for CdnaFlow<'_> {
             mt.fill(ZERO);
         }
         let plane = h * w;
+        let mut starts = [0usize; LANES];
+        for (l, start) in starts.iter_mut().enumerate().take(lanes) {
+            *start = self.offsets(first + l, t).1 + win_out.x0;
+        }
         let mut bad = false;
-        for l in 0..lanes {
-            let (_, mbase) = self.offsets(first + l, t);
-            for c in 0..=c_n {
-                for yo in win_out.y0..win_out.y1 {
-                    let start = mbase + c * plane + yo * w;
-                    let src = &self.masks[start + win_out.x0..start + win_out.x1];
-                    bad |= any_non_finite(src);
-                    let dst_start = c * area + (yo - win_out.y0) * ow;
-                    for (dst, &v) in mt[dst_start..dst_start + ow].iter_mut().zip(src) {
-                        dst[l] = v;
-                    }
-                }
+        for c in 0..=c_n {
+            for yo in win_out.y0..win_out.y1 {
+                let dst = c * area + (yo - win_out.y0) * ow;
+                bad |= gather_transposed::<FMA>(self.masks, &starts, lanes, c * plane + yo * w, &mut mt[dst..dst + ow]);
             }
         }
         if bad {
@@ -529,7 +620,7 @@ impl FlowOperator for CdnaFlow<'_> {
 }
 
 /// The CDNA output values of one step over `win_out`, from the transposed kernels
-/// `taps[(i*k + j)*C + c]` and masks `mt[c*area + index]`. `CN > 0`: C = CN known at
+/// `taps[c*k*k + i*k + j]` and masks `mt[c*area + index]`. `CN > 0`: C = CN known at
 /// compile time (accumulators stay in registers); `CN = 0`: C = `acc_dyn.len()`.
 #[inline(always)]
 fn cdna_outputs<const FMA: bool, const CN: usize>(
@@ -542,10 +633,9 @@ fn cdna_outputs<const FMA: bool, const CN: usize>(
     acc_dyn: &mut [Lanes],
     prefetch: &mut PrefetchQueue,
 ) {
-    let c_n = if CN > 0 { CN } else { acc_dyn.len() };
     let mut acc_fixed = [ZERO; CN];
     let acc: &mut [Lanes] = if CN > 0 { &mut acc_fixed } else { acc_dyn };
-    let (r, ow, area) = (k / 2, win_out.width(), win_out.area());
+    let (r, kk, ow, area) = (k / 2, k * k, win_out.width(), win_out.area());
     for yo in win_out.y0..win_out.y1 {
         let (i0, i1) = tap_range(yo, r, k, win_in.y0, win_in.y1);
         let row_start = (yo - win_out.y0) * ow;
@@ -555,13 +645,24 @@ fn cdna_outputs<const FMA: bool, const CN: usize>(
             let (j0, j1) = tap_range(xo, r, k, win_in.x0, win_in.x1);
             prefetch.issue();
             acc.fill(ZERO);
+            let nj = j1 - j0;
             for i in i0..i1 {
                 let start = win_in.index(yo + i - r, xo + j0 - r);
-                let inputs = &cur[start..start + (j1 - j0)];
-                let ktaps = &taps[(i * k + j0) * c_n..(i * k + j1) * c_n];
-                for (p, kc) in inputs.iter().zip(ktaps.chunks_exact(c_n)) {
-                    for (a, kv) in acc.iter_mut().zip(kc) {
-                        madd::<FMA>(a, kv, p);
+                let inputs = &cur[start..start + nj];
+                let tap0 = i * k + j0;
+                if CN > 0 {
+                    // Each input is loaded once and used by all C accumulators.
+                    let rows: [&[Lanes]; CN] = std::array::from_fn(|c| &taps[c * kk + tap0..][..nj]);
+                    for (jj, p) in inputs.iter().enumerate() {
+                        for (a, row) in acc.iter_mut().zip(&rows) {
+                            madd::<FMA>(a, &row[jj], p);
+                        }
+                    }
+                } else {
+                    for (c, a) in acc.iter_mut().enumerate() {
+                        for (p, kv) in inputs.iter().zip(&taps[c * kk + tap0..][..nj]) {
+                            madd::<FMA>(a, kv, p);
+                        }
                     }
                 }
             }
@@ -607,8 +708,12 @@ impl FlowOperator for DenseFlow<'_> {
         self.geo
     }
 
-    fn new_scratch(&self) -> Scratch {
-        self.geo.scratch(self.geo.k * self.geo.k, 0, 0)
+    fn data_bytes(&self) -> usize {
+        std::mem::size_of_val(self.flows)
+    }
+
+    fn new_scratch(&self, max_area: usize) -> Scratch {
+        self.geo.scratch(max_area, self.geo.k * self.geo.k, 0, 0)
     }
 
     fn queue_step_lines(&self, first: usize, lanes: usize, t: usize, win: Window, queue: &mut PrefetchQueue) {
@@ -666,6 +771,11 @@ impl FlowOperator for DenseFlow<'_> {
     }
 }
 
+/// Flow arrays up to this size are left to the caches: written by the model just before,
+/// they are mostly cache-resident, and there the prefetch queue only costs time (measured
+/// here: +25% at M = 40, 64×64; −20% at M = 1000, where the arrays are ~300 MB).
+const PREFETCH_ABOVE_BYTES: usize = 32 << 20;
+
 /// Samples `first .. first + lanes` (one lane group) and one pixel's start position.
 #[derive(Clone, Copy, Debug)]
 pub struct Lanegroup {
@@ -703,7 +813,7 @@ pub fn propagate_task<Op: FlowOperator>(
     let geo = op.geometry();
     let r = geo.radius();
     scratch.prefetch.clear();
-    if let Some(n) = task.next {
+    if let Some(n) = task.next.filter(|_| op.data_bytes() > PREFETCH_ABOVE_BYTES) {
         let (mut ahead, mut here, mut outputs) = (n.start.start_window(), win, 0);
         for t in 0..geo.steps {
             ahead = ahead.dilate(r, geo.height, geo.width);
@@ -731,8 +841,15 @@ where
     R: Send,
     F: Fn(Task, &mut Scratch) -> CoreResult<R> + Sync,
 {
-    let m = op.geometry().samples;
+    let geo = op.geometry();
+    let m = geo.samples;
     let n_pixels = pixels.len();
+    // Windows only grow, so the last step's window of the widest pixel bounds them all.
+    let max_area = pixels
+        .iter()
+        .map(|p| (0..geo.steps).fold(p.start_window(), |w, _| w.dilate(geo.radius(), geo.height, geo.width)).area())
+        .max()
+        .unwrap_or(0);
     let n_tasks = m.div_ceil(LANES) * n_pixels;
     let lanegroup = |id: usize| {
         let first = (id / n_pixels) * LANES;
@@ -742,7 +859,7 @@ where
         (0..n_tasks)
             .into_par_iter()
             .map_init(
-                || op.new_scratch(),
+                || op.new_scratch(max_area),
                 |scratch, id| {
                     // rayon hands each worker contiguous id ranges, so id + 1 is usually next.
                     let next = (id + 1 < n_tasks).then(|| lanegroup(id + 1));

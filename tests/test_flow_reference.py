@@ -267,3 +267,24 @@ def test_gil_is_released_during_the_kernel():
     ]
     assert max(t1 - t0 for t0, t1 in calls) > 0.02, "call too short to tell"
     assert max(in_middle) > 0
+
+
+def test_large_inputs_take_the_prefetching_path_and_agree_with_small_calls():
+    # Mask arrays above 32 MiB are read through the prefetch queue; results must equal
+    # those of the same samples scored in small (cache-resident, no prefetch) batches.
+    rng = np.random.default_rng(10)
+    m, steps, c, k, h, w = 144, 3, 5, 5, 64, 64
+    kernels, masks = random_cdna(rng, m, steps, c, k, h, w)
+    assert masks.nbytes > 32 << 20
+    pixels = np.array([[20.0, 30.0], [40.5, 10.0], [63.0, 0.0]])
+    goals = np.array([[22.0, 33.0], [38.0, 12.0], [60.0, 2.5]])
+    whole = vfmpc.score_cdna(kernels, masks, pixels, goals, cost="distance")
+    maps = vfmpc.propagate_cdna(kernels, masks, pixels)
+    for lo in range(0, m, 48):
+        part = slice(lo, lo + 48)
+        np.testing.assert_array_equal(whole[part], vfmpc.score_cdna(kernels[part], masks[part], pixels, goals, cost="distance"))
+        np.testing.assert_array_equal(maps[part], vfmpc.propagate_cdna(kernels[part], masks[part], pixels))
+    flows = rng.random((44, 2, 64, 64, 5, 5), dtype=np.float32) / 25
+    assert flows.nbytes > 32 << 20
+    dense = vfmpc.propagate_dense(flows, pixels)
+    np.testing.assert_array_equal(dense[:8], vfmpc.propagate_dense(flows[:8], pixels))
