@@ -37,7 +37,12 @@ def cli_args(**overrides) -> argparse.Namespace:
     argv = []
     for key, value in overrides.items():
         flag = "--" + key.replace("_", "-")
-        argv += [flag] if value is True else [flag, str(value)]
+        if value is True:
+            argv += [flag]
+        elif isinstance(value, list):
+            argv += [flag, *map(str, value)]
+        else:
+            argv += [flag, str(value)]
     return parser.parse_args(argv)
 
 
@@ -143,3 +148,24 @@ def test_angle_metrics_on_a_rotate_task():
     assert row["angle_error_final_deg"] == pytest.approx(row["angle_error_initial_deg"], abs=0.5)
     assert abs(row["achieved_rotation_deg"]) < 0.5 and row["right_way"] is False
     assert np.isfinite(row["commanded_rotation_deg"]) and abs(row["commanded_rotation_deg"]) > 10
+
+
+def test_report_merges_results_of_the_same_suite(tmp_path, capsys):
+    suite = load_tasks("default")
+    suite = TaskSuite(suite.name, suite.image_size, suite.tasks[:1], "")
+    from vfmpc.eval.report import summarize
+
+    parts = []
+    for i, method in enumerate(("initial", "random")):
+        results = evaluate(suite, parse_methods(method), config=EvalConfig(steps=2), progress=False)
+        path = tmp_path / f"{i}.json"
+        path.write_text(json.dumps(summarize(results, suite="default", checkpoint="x")))
+        parts.append(path)
+    out = tmp_path / "merged.json"
+    assert harness.run(cli_args(report=parts, json=out)) == 0
+    merged = json.loads(out.read_text())
+    assert set(merged["methods"]) == {"initial", "random"}
+    assert "random" in capsys.readouterr().out
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"suite": "rotate", "methods": {}}))
+    assert harness.run(cli_args(report=[parts[0], other])) == 2

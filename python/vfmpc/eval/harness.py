@@ -423,11 +423,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="only the first N tasks")
     parser.add_argument("--no-resume", action="store_true", help="ignore episodes finished by an earlier run")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--report", nargs="+", default=None, metavar="JSON",
+        help="run nothing: print one table from results JSONs of the same suite (and write it with --json)",
+    )
+
+
+def _report_only(args: argparse.Namespace) -> int:
+    from vfmpc.eval.report import format_report, merge_summaries
+
+    try:
+        summaries = []
+        for path in args.report:
+            try:
+                summaries.append(json.loads(Path(path).read_text()))
+            except (OSError, json.JSONDecodeError) as exc:
+                raise ValueError(f"report: cannot read {path}: {exc}") from None
+        merged = merge_summaries(summaries)
+    except ValueError as exc:
+        print(f"vfmpc eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(format_report(merged))
+    if args.json:
+        write_json_atomic(args.json, merged)
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
     from vfmpc.eval.report import format_report, summarize
 
+    if args.report:
+        return _report_only(args)
     try:
         suite = load_tasks(args.tasks)
         methods = parse_methods(args.methods)

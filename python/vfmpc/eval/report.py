@@ -6,7 +6,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["summarize", "summarize_timing", "format_report", "format_table", "format_timing"]
+__all__ = ["summarize", "summarize_timing", "merge_summaries", "format_report", "format_table", "format_timing"]
 
 _TIMING_KEYS = ("model_s", "scoring_s", "cem_s", "flow_s", "flow_wait_s", "total_s")
 
@@ -158,3 +158,21 @@ def format_report(summary: Mapping[str, Any]) -> str:
     if timing:
         parts.append(timing)
     return "\n\n".join(parts)
+
+
+def merge_summaries(summaries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One report from several results JSONs of the same suite (e.g. the baselines and the
+    model's variants run separately); a method present twice keeps the later one."""
+    if not summaries:
+        raise ValueError("summaries: need at least one results JSON")
+    suites = {s.get("suite") for s in summaries}
+    if len(suites) != 1:
+        raise ValueError(f"summaries: results of different suites cannot be merged: {sorted(map(str, suites))}")
+    merged: dict[str, Any] = {"suite": summaries[0].get("suite"), "methods": {}, "timing": {}, "parts": []}
+    for summary in summaries:
+        merged["methods"].update(summary["methods"])
+        merged["timing"].update(summary.get("timing", {}))
+        merged["parts"].append({k: summary.get(k) for k in ("checkpoint", "config", "seed", "repeats")})
+    checkpoints = sorted({str(p["checkpoint"]) for p in merged["parts"]})
+    merged["checkpoint"] = ", ".join(checkpoints)
+    return merged
