@@ -109,7 +109,7 @@ pub fn parse_points(
     width: usize,
     arg: &'static str,
 ) -> CoreResult<Vec<Point>> {
-    if data.len() % 2 != 0 {
+    if !data.len().is_multiple_of(2) {
         return Err(CoreError::value(arg, "must have shape [P, 2] (row, col)"));
     }
     if data.is_empty() {
@@ -269,7 +269,7 @@ impl Geometry {
         arg: &'static str,
         image_arg: &'static str,
     ) -> CoreResult<Self> {
-        if k % 2 == 0 {
+        if k.is_multiple_of(2) {
             return Err(CoreError::value(arg, format!("kernel size k must be odd, got {k}")));
         }
         if steps == 0 {
@@ -623,6 +623,7 @@ impl FlowOperator for CdnaFlow<'_> {
 /// `taps[c*k*k + i*k + j]` and masks `mt[c*area + index]`. `CN > 0`: C = CN known at
 /// compile time (accumulators stay in registers); `CN = 0`: C = `acc_dyn.len()`.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn cdna_outputs<const FMA: bool, const CN: usize>(
     (win_in, win_out): (Window, Window),
     k: usize,
@@ -743,15 +744,13 @@ impl FlowOperator for DenseFlow<'_> {
                 prefetch.issue();
                 // This position's flow kernel for every lane, transposed to taps[i*k + j].
                 // Only the taps that can meet the support are read (and checked).
-                for l in 0..lanes {
-                    let base = self.offset(first + l, t, yo, xo);
-                    for i in i0..i1 {
-                        let src = &self.flows[base + i * k + j0..base + i * k + j1];
-                        bad |= any_non_finite(src);
-                        for (dst, &v) in taps[i * k + j0..i * k + j1].iter_mut().zip(src) {
-                            dst[l] = v;
-                        }
-                    }
+                let mut starts = [0usize; LANES];
+                for (l, start) in starts.iter_mut().enumerate().take(lanes) {
+                    *start = self.offset(first + l, t, yo, xo);
+                }
+                for i in i0..i1 {
+                    let row = &mut taps[i * k + j0..i * k + j1];
+                    bad |= gather_transposed::<FMA>(self.flows, &starts, lanes, i * k + j0, row);
                 }
                 let mut total = ZERO;
                 for i in i0..i1 {
@@ -1045,6 +1044,39 @@ pub(crate) mod tests {
                 assert_maps_close(&got, &want, pixels.len(), p, h * w);
             }
         }
+    }
+
+    #[test]
+    fn simd_and_scalar_transposes_agree() {
+        if !use_avx2_fma() {
+            return; // only the scalar path exists on this CPU
+        }
+        let mut rng = TestRng::new(4);
+        let src: Vec<f32> = (0..4000).map(|_| rng.uniform()).collect();
+        for lanes in [1, 3, 8] {
+            for n in [1, 5, 8, 13, 17] {
+                // The last start puts the segment at the very end of `src` (scalar tail).
+                let starts: [usize; LANES] = std::array::from_fn(|l| if l + 1 == lanes { 4000 - n - 7 } else { l * 331 + 5 });
+                for offset in [0, 3, 7] {
+                    let (mut simd, mut scalar) = (vec![ZERO; n], vec![ZERO; n]);
+                    assert!(!gather_transposed::<true>(&src, &starts, lanes, offset, &mut simd));
+                    assert!(!gather_transposed::<false>(&src, &starts, lanes, offset, &mut scalar));
+                    for j in 0..n {
+                        for l in 0..lanes {
+                            assert_eq!(simd[j][l], src[starts[l] + offset + j]);
+                        }
+                        assert_eq!(simd[j][..lanes], scalar[j][..lanes]);
+                    }
+                }
+            }
+        }
+        // Non-finite values are reported only when they are inside the segment.
+        let mut bad = src.clone();
+        bad[100 + 9] = f32::NAN;
+        let starts = [100usize; LANES];
+        assert!(!gather_transposed::<true>(&bad, &starts, 8, 0, &mut vec![ZERO; 9]));
+        assert!(gather_transposed::<true>(&bad, &starts, 8, 0, &mut vec![ZERO; 10]));
+        assert!(gather_transposed::<false>(&bad, &starts, 8, 0, &mut vec![ZERO; 10]));
     }
 
     #[test]
