@@ -182,7 +182,8 @@ class CEMController(Controller):
             tic = time.perf_counter()
             self.planner.tell(scores)
             self._timing["cem_s"] += time.perf_counter() - tic
-            i = int(np.argmax(scores))
+            # NaN ranks last, as in the planner: never the executed sample while any is finite.
+            i = int(np.nanargmax(scores)) if np.isfinite(scores).any() else 0
             if scores[i] > best.score or best.actions is None:
                 best = _Best(float(scores[i]), actions[i].copy(), {k: v[i] for k, v in extra.items()})
         # The plan record (GIF material) is bookkeeping, not part of the replan time.
