@@ -4,7 +4,8 @@ The reference is what a planner does without the Rust core: propagate the P one-
 all M samples over the full image with F.conv2d (per-sample kernels via groups=M) and the
 mask mix, in float32, then read the log-probability at the goals. Both paths score the same
 inputs; the script checks that the scores agree, then prints both times (best of --repeats),
-their ratio, and the 1- vs 2-thread times of the Rust kernel.
+their ratio, the Rust time on torch-allocated copies of the inputs, and the 1- vs 2-thread
+times of the Rust kernel.
 
     .venv/bin/python benches/compare_torch.py [--samples 1000] [--repeats 5]
 """
@@ -89,6 +90,13 @@ def main() -> int:
     t_ours, scores = best_time(ours, args.repeats * 4)
     np.testing.assert_allclose(scores, ref, rtol=1e-4, atol=1e-4)
 
+    # The same values in memory allocated by torch (what a model's .numpy() outputs are):
+    # here numpy's large arrays get transparent huge pages and torch's do not, and with
+    # 4 KiB pages the scattered window reads cost many more TLB misses.
+    kernels_t, masks_t = kt.clone().numpy(), mt.clone().numpy()
+    vfmpc.score_cdna(kernels_t, masks_t, pixels, goals, eps=eps)
+    t_torch_mem, _ = best_time(lambda: vfmpc.score_cdna(kernels_t, masks_t, pixels, goals, eps=eps), args.repeats * 4)
+
     default_threads = vfmpc.num_threads()
     per_threads = {}
     try:
@@ -102,6 +110,8 @@ def main() -> int:
     print(f"dense torch reference (float32, full image): {t_torch * 1e3:9.2f} ms")
     print(f"vfmpc.score_cdna ({default_threads} threads):          {t_ours * 1e3:9.2f} ms")
     print(f"ratio torch / vfmpc:                         {t_torch / t_ours:9.1f}x")
+    print(f"vfmpc.score_cdna, torch-allocated inputs:    {t_torch_mem * 1e3:9.2f} ms "
+          f"(ratio {t_torch / t_torch_mem:.1f}x)")
     print(f"vfmpc 1 thread: {per_threads[1] * 1e3:.2f} ms, 2 threads: {per_threads[2] * 1e3:.2f} ms, "
           f"speed-up {per_threads[1] / per_threads[2]:.2f}x")
     print("scores agree with the reference (rtol 1e-4)")
