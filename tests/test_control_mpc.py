@@ -187,3 +187,16 @@ def test_settings_are_overridable_and_validated():
         VisualMPC(predictor).reset(None, world.observe(), np.zeros((1, 2)), np.zeros((1, 2)), None)
     with pytest.raises(ValueError, match="pixels/goals"):
         VisualMPC(predictor).reset(None, world.observe(), np.zeros((1, 2)), np.zeros((2, 2)), WorldTracker(world))
+
+
+def test_still_candidate_holds_a_pixel_that_is_on_its_goal():
+    """With the pixel already on its goal, scoring "hold still" beside the samples makes the
+    controller stop; the CEM fit only sees its own samples."""
+    start = np.array([[16.0, 16.0]])
+    predictor = ShiftPredictor()
+    world = ShiftWorld(start[0])
+    mpc = VisualMPC(predictor, cost="logprob", still_candidate=True, seed=2)
+    mpc.reset(None, world.observe(), start, start.copy(), WorldTracker(world))
+    action = mpc.act(None, world.observe())
+    assert not np.any(action)
+    assert predictor.calls == [41, 40, 40, 40]

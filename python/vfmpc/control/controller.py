@@ -95,6 +95,9 @@ class CEMSchedule:
     tie_actions: bool = True
     warm_start: bool = True
     keep_elites: float = 0.0  # iCEM: share of elites carried into the next round/step (0: paper)
+    # Also score "hold still" (the zero action) in every step's first round, outside the CEM
+    # fit; once the pixel sits on its goal, the sampled pushes can all be worse (off: paper).
+    still_candidate: bool = False
 
     def __post_init__(self) -> None:
         for name in ("horizon", "first_iterations", "first_samples", "elites", "replan_iterations", "replan_samples"):
@@ -176,11 +179,14 @@ class CEMController(Controller):
         for j in range(iterations):
             tic = time.perf_counter()
             actions = np.asarray(self.planner.ask(samples))
+            asked = actions.shape[0]
+            if s.still_candidate and j == 0:
+                actions = np.concatenate([actions, np.zeros_like(actions[:1])])
             self._timing["cem_s"] += time.perf_counter() - tic
             scores, extra = self._score(actions, j)
             scores = np.asarray(scores, dtype=np.float64)
             tic = time.perf_counter()
-            self.planner.tell(scores)
+            self.planner.tell(scores[:asked])  # the CEM fits its own samples only
             self._timing["cem_s"] += time.perf_counter() - tic
             # NaN ranks last, as in the planner: never the executed sample while any is finite.
             i = int(np.nanargmax(scores)) if np.isfinite(scores).any() else 0

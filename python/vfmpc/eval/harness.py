@@ -44,7 +44,7 @@ __all__ = [
 METHODS = ("initial", "random", "move_to_goal", "servo", "visual_mpc", "oracle_mpc")
 _TRACKED = ("servo", "visual_mpc")
 _INT_OPTIONS = {n for n in CEMSchedule.__dataclass_fields__ if CEMSchedule.__dataclass_fields__[n].type == "int"}
-_BOOL_OPTIONS = {"tie_actions", "warm_start"}
+_BOOL_OPTIONS = {"tie_actions", "warm_start", "still_candidate"}
 _FLOAT_OPTIONS = {"goal_sigma", "eps", "keep_elites"}
 _METHOD_OPTIONS = {
     "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites"} | _INT_OPTIONS | _BOOL_OPTIONS,
