@@ -139,7 +139,7 @@ def test_rotate_suite_asks_for_rotations(env):
         start, goals = task.resolve(env, 64)
         a, b = start[1] - start[0], goals[1] - goals[0]
         turn = math.degrees(math.atan2(a[1] * b[0] - a[0] * b[1], a @ b))
-        assert 10.0 <= abs(turn) <= 60.0, (task.name, turn)  # 25-40 deg on the table, seen obliquely
+        assert 15.0 <= abs(turn) <= 80.0, (task.name, turn)  # 35-55 deg on the table, seen obliquely
         assert task.name.endswith("ccw") or task.name.endswith("cw")
 
 
