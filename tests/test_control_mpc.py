@@ -179,6 +179,8 @@ def test_settings_are_overridable_and_validated():
         VisualMPC(predictor, cost="hinge")
     with pytest.raises(ValueError, match="goal_sigma"):
         VisualMPC(predictor, goal_sigma=-1.0)
+    with pytest.raises(ValueError, match="goal_sigma"):
+        VisualMPC(predictor, cost="distance", goal_sigma=1.0)
     with pytest.raises(TypeError, match="horizn"):
         VisualMPC(predictor, horizn=3)
     with pytest.raises(ValueError, match="elites"):

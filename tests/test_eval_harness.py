@@ -138,6 +138,8 @@ def test_cli_rejects_bad_arguments(capsys):
     assert "neither a built-in suite" in capsys.readouterr().err
     assert harness.run(cli_args(methods="initial,fly", quiet=True)) == 2
     assert harness.run(cli_args(methods="initial", limit=0, quiet=True)) == 2
+    assert harness.run(cli_args(methods="visual_mpc[cost=distance;goal_sigma=1]", quiet=True)) == 2
+    assert "only applies to cost=logprob" in capsys.readouterr().err
 
 
 def test_angle_metrics_on_a_rotate_task():

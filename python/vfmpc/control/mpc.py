@@ -65,6 +65,8 @@ class VisualMPC(CEMController):
             raise ValueError(f"cost: expected one of {COSTS}, got {cost!r}")
         if not np.isfinite(goal_sigma) or goal_sigma < 0:
             raise ValueError(f"goal_sigma: expected a finite value >= 0, got {goal_sigma!r}")
+        if goal_sigma > 0 and cost != "logprob":
+            raise ValueError('goal_sigma: a Gaussian goal only applies to cost="logprob"')
         if not hasattr(predictor, "predict_flows"):
             raise TypeError("predictor: expected an object with predict_flows(images, states, actions)")
         base = schedule or CEMSchedule()

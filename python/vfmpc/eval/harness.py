@@ -465,6 +465,11 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"steps: expected >= 1, got {args.steps}")
         if args.goal_sigma < 0:
             raise ValueError(f"goal-sigma: expected >= 0, got {args.goal_sigma}")
+        for spec in methods:
+            options = dict(spec.options)
+            cost, sigma = options.get("cost", args.cost), options.get("goal_sigma", args.goal_sigma)
+            if spec.kind == "visual_mpc" and sigma > 0 and cost != "logprob":
+                raise ValueError(f"methods: {spec.label}: goal_sigma only applies to cost=logprob")
     except ValueError as exc:
         print(f"vfmpc eval: error: {exc}", file=sys.stderr)
         return 2
