@@ -21,6 +21,24 @@ from vfmpc.sim import objects as lib  # noqa: E402
 from vfmpc.sim.scene import (BIN_HALF, MAX_OBJECTS_PER_SCENE, PUSHER_LIMIT,  # noqa: E402
                              PUSHER_RADIUS, ObjectSpec, Scene, sample_scene)
 
+def _preload_triton() -> None:
+    """Load triton (shipped with torch) before the first EGL context, if it is installed.
+
+    Mesa's EGL/llvmpipe loads its own LLVM; importing triton's LLVM-based extension *after*
+    that segfaults the process (seen here: render a frame, then build a torch.optim.Adam,
+    which imports torch._dynamo -> triton). Loaded first, both coexist. Costs ~0.2 s once."""
+    import importlib.util
+    import sys
+
+    if "triton" in sys.modules:
+        return
+    try:
+        if importlib.util.find_spec("triton") is not None:
+            import triton  # noqa: F401
+    except Exception:  # a broken triton must not stop rendering; torch then runs without it
+        pass
+
+
 CONTROL_DT = 0.2            # seconds per env step (5 Hz, as in the paper)
 PHYSICS_DT = 0.01           # MuJoCo timestep; 20 substeps per env step
 MAX_STEP = 0.03             # metres of commanded pusher displacement per unit action
@@ -234,6 +252,7 @@ class PushEnv(gym.Env):
     def _renderer(self, size: int) -> mujoco.Renderer:
         renderer = self._renderers.get(size)
         if renderer is None:
+            _preload_triton()
             renderer = mujoco.Renderer(self.model, size, size)
             self._renderers[size] = renderer
         return renderer
