@@ -234,7 +234,7 @@ def test_gil_is_released_during_the_kernel():
     # While one thread is inside score_cdna, another Python thread must keep running. With
     # the GIL held, the spinner could only run right before entering or right after
     # leaving the call (at a GIL switch), never in the middle of it.
-    m, steps, c, k, h, w = 200, 8, 5, 5, 48, 48
+    m, steps, c, k, h, w = 800, 8, 5, 5, 48, 48  # long enough (>20 ms) even on a quiet machine
     kernels = np.full((m, steps, c, k, k), 1.0 / (k * k), np.float32)
     masks = np.full((m, steps, c + 1, h, w), 1.0 / (c + 1), np.float32)
     pixels = np.array([[24.0, 24.0], [20.0, 26.0], [27.0, 21.0]])
