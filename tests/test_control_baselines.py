@@ -2,19 +2,9 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from vfmpc.control import DoNothing, MoveToGoal, OracleMPC, RandomPolicy, Servo, ground_truth_pixels, pixel_to_plane
 from vfmpc.eval.tasks import load_tasks
-
-
-@pytest.fixture(scope="module")
-def env():
-    from vfmpc.sim import PushEnv
-
-    env = PushEnv(image_size=64)
-    yield env
-    env.close()
 
 
 def pusher_pixel(env, obs) -> np.ndarray:

@@ -8,15 +8,6 @@ from vfmpc.control import FlowTracker, OracleTracker, Servo, ground_truth_pixels
 from vfmpc.eval.tasks import load_tasks
 
 
-@pytest.fixture(scope="module")
-def env():
-    from vfmpc.sim import PushEnv
-
-    env = PushEnv(image_size=64)
-    yield env
-    env.close()
-
-
 def test_rescale_pixels_matches_the_camera_at_both_resolutions(env):
     task = load_tasks("default").tasks[0]
     env.reset(seed=task.seed, options={"scene": task.scene()})

@@ -96,15 +96,6 @@ def test_load_tasks_reports_missing_files_and_bad_json(tmp_path):
     assert load_tasks(good).name == "mine"
 
 
-@pytest.fixture(scope="module")
-def env():
-    from vfmpc.sim import PushEnv
-
-    env = PushEnv(image_size=64)
-    yield env
-    env.close()
-
-
 def test_default_suite_matches_its_specification(env):
     """10 novel-object pushes, 4-6 px from the goal, the pusher 5-8 cm behind the object
     w.r.t. the goal direction (within 40 degrees)."""

@@ -6,16 +6,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
-from vfmpc.sim import PushEnv
 from vfmpc.sim.camera import robot_camera_pose
 from vfmpc.sim.scene import BIN_HALF
-
-
-@pytest.fixture(scope="module")
-def env():
-    e = PushEnv(image_size=64)
-    yield e
-    e.close()
 
 
 def disc_scene(robot, pos):
