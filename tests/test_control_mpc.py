@@ -127,7 +127,8 @@ def test_first_plan_lands_the_pixel_on_the_goal(cost, goal_sigma, offset):
     goal = start + np.array([offset])
     predictor = ShiftPredictor()
     world = ShiftWorld(start[0])
-    mpc = VisualMPC(predictor, cost=cost, goal_sigma=goal_sigma, seed=3)
+    # Full-range actions: the farthest goals need 4 px in three tied steps of GAIN px.
+    mpc = VisualMPC(predictor, cost=cost, goal_sigma=goal_sigma, seed=3, action_limit=1.0)
     mpc.reset(None, world.observe(), start, goal, WorldTracker(world))
     action = mpc.act(None, world.observe())
     plan = mpc.plans[0]
@@ -150,7 +151,7 @@ def test_closed_loop_reaches_the_goal_and_replans_with_the_paper_schedule(cost):
     goal = np.array([[17.5, 15.0]])
     predictor = ShiftPredictor()
     world = ShiftWorld(start[0])
-    mpc = VisualMPC(predictor, cost=cost, goal_sigma=0.5 if cost == "logprob" else 0.0, seed=11)
+    mpc = VisualMPC(predictor, cost=cost, goal_sigma=0.5 if cost == "logprob" else 0.0, seed=11, action_limit=1.0)
     obs = world.observe()
     mpc.reset(None, obs, start, goal, WorldTracker(world))
     for _ in range(8):
@@ -202,3 +203,45 @@ def test_still_candidate_holds_a_pixel_that_is_on_its_goal():
     action = mpc.act(None, world.observe())
     assert not np.any(action)
     assert predictor.calls == [41, 40, 40, 40]
+
+
+@pytest.mark.parametrize("cost", ["logprob", "distance"])
+def test_action_limit_bounds_every_sample_and_the_loop_still_arrives(cost):
+    """The default half-range bound: no sampled or executed action leaves [-0.5, 0.5], and the
+    closed loop reaches a goal 5 px away in more (smaller) steps."""
+    start = np.array([[12.0, 20.0]])
+    goal = np.array([[15.0, 16.0]])
+    predictor = ShiftPredictor()
+    seen: list[np.ndarray] = []
+    original = predictor.predict_flows
+
+    def recording(images, states, actions):
+        seen.append(np.asarray(actions).copy())
+        return original(images, states, actions)
+
+    predictor.predict_flows = recording
+    world = ShiftWorld(start[0])
+    mpc = VisualMPC(predictor, cost=cost, goal_sigma=0.5 if cost == "logprob" else 0.0, seed=5)
+    assert mpc.schedule.action_limit == 0.5
+    obs = world.observe()
+    mpc.reset(None, obs, start, goal, WorldTracker(world))
+    executed = []
+    for _ in range(12):
+        executed.append(mpc.act(None, obs))
+        obs = world.step(executed[-1])
+    assert np.linalg.norm(world.pixel - goal[0]) < 0.6
+    assert max(np.abs(a).max() for a in seen) <= 0.5 + 1e-6
+    assert np.abs(np.stack(executed)).max() <= 0.5 + 1e-6
+    # At most GAIN * 0.5 px per axis and step, so the 4 px column offset took >= 6 steps.
+    reached = int(np.argmax([np.abs(start[0, 1] + GAIN * np.cumsum(executed, 0)[i, 1] - goal[0, 1]) < 0.6 for i in range(12)]))
+    assert reached >= 5
+
+
+def test_action_limit_and_step_weights_are_validated():
+    predictor = ShiftPredictor()
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="action_limit"):
+            VisualMPC(predictor, action_limit=bad)
+    with pytest.raises(ValueError, match="step_weights"):
+        VisualMPC(predictor, step_weights=[1.0, 1.0])
+    assert VisualMPC(predictor, action_limit=1.0).planner.high == [1.0, 1.0]

@@ -120,12 +120,18 @@ def test_method_specs_parse_and_fail_clearly():
         "initial", "visual_mpc[cost=distance;goal_sigma=1.5]", "visual_mpc", "servo[tracker=oracle]",
     ]
     assert dict(specs[1].options) == {"cost": "distance", "goal_sigma": 1.5}
+    tuned = parse_methods("visual_mpc[action_limit=0.4;step_weights=0.5:0.5:1],oracle_mpc[action_limit=1]")
+    assert dict(tuned[0].options) == {"action_limit": 0.4, "step_weights": (0.5, 0.5, 1.0)}
+    assert tuned[0].label == "visual_mpc[action_limit=0.4;step_weights=0.5:0.5:1]"
+    assert dict(tuned[1].options) == {"action_limit": 1.0}
     for bad, message in [
         ("teleport", "unknown method"),
         ("visual_mpc[cost=hinge]", "expected logprob or distance"),
         ("random[cost=distance]", "takes no options"),
         ("visual_mpc[first_samples=many]", "bad value"),
         ("visual_mpc[tracker]", "key=value"),
+        ("visual_mpc[step_weights=1:x]", "bad value"),
+        ("servo[action_limit=0.5]", "no option"),
         ("initial,initial", "duplicate"),
         ("", "no method"),
     ]:

@@ -84,7 +84,8 @@ class Controller:
 @dataclass(frozen=True)
 class CEMSchedule:
     """The paper's CEM schedule: J=4, M=40, K=10 for the first plan; J=1, M=20 warm-started
-    (the previous distribution shifted one step) when replanning; H=3 with tied actions."""
+    (the previous distribution shifted one step) when replanning; H=3 with tied actions; and
+    vfmpc's action bound (``action_limit``, half the env's range; 1.0 is the paper's)."""
 
     horizon: int = 3
     first_iterations: int = 4
@@ -98,6 +99,12 @@ class CEMSchedule:
     # Also score "hold still" (the zero action) in every step's first round, outside the CEM
     # fit; once the pixel sits on its goal, the sampled pushes can all be worse (off: paper).
     still_candidate: bool = False
+    # Bound of every sampled action coordinate, a share of the env's full range [-1, 1]
+    # (1.0: the full range, as the paper sampled its robot's). One full-range step moves a
+    # pushed object 2-4 px at 64x64, most of a task; the model under-predicts how far, so
+    # full-range plans overshoot. Half-range steps let the loop correct: on the default suite
+    # final/initial 0.56 -> 0.27 (docs/EVALUATION.md).
+    action_limit: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("horizon", "first_iterations", "first_samples", "elites", "replan_iterations", "replan_samples"):
@@ -106,6 +113,8 @@ class CEMSchedule:
                 raise ValueError(f"{name}: expected a positive int, got {value!r}")
         if not 0.0 <= self.keep_elites <= 1.0:
             raise ValueError(f"keep_elites: expected a share in [0, 1], got {self.keep_elites!r}")
+        if not (np.isfinite(self.action_limit) and 0.0 < self.action_limit <= 1.0):
+            raise ValueError(f"action_limit: expected a share in (0, 1], got {self.action_limit!r}")
         if self.elites > min(self.first_samples, self.replan_samples):
             raise ValueError(
                 f"elites: {self.elites} exceeds the samples per iteration "
@@ -136,8 +145,8 @@ class CEMController(Controller):
         self.planner = CEMPlanner(
             action_dim=self.action_dim,
             horizon=s.horizon,
-            low=[-1.0] * self.action_dim,
-            high=[1.0] * self.action_dim,
+            low=[-s.action_limit] * self.action_dim,
+            high=[s.action_limit] * self.action_dim,
             samples=s.first_samples,
             elites=s.elites,
             iterations=s.first_iterations,

@@ -83,6 +83,11 @@ class VisualMPC(CEMController):
         self.eps = float(eps)
         self.pixel_weights = None if pixel_weights is None else np.asarray(pixel_weights, np.float64)
         self.step_weights = None if step_weights is None else np.asarray(step_weights, np.float64)
+        if self.step_weights is not None and self.step_weights.shape != (base.horizon,):
+            raise ValueError(
+                f"step_weights: expected one weight per horizon step ({base.horizon}), "
+                f"got shape {self.step_weights.shape}"
+            )
         self.overlap_tracking = bool(overlap_tracking)
         self.record = bool(record)
         self._pool: ThreadPoolExecutor | None = None

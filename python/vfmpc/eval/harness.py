@@ -45,10 +45,10 @@ METHODS = ("initial", "random", "move_to_goal", "servo", "visual_mpc", "oracle_m
 _TRACKED = ("servo", "visual_mpc")
 _INT_OPTIONS = {n for n in CEMSchedule.__dataclass_fields__ if CEMSchedule.__dataclass_fields__[n].type == "int"}
 _BOOL_OPTIONS = {"tie_actions", "warm_start", "still_candidate"}
-_FLOAT_OPTIONS = {"goal_sigma", "eps", "keep_elites"}
+_FLOAT_OPTIONS = {"goal_sigma", "eps", "keep_elites", "action_limit"}
 _METHOD_OPTIONS = {
-    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites"} | _INT_OPTIONS | _BOOL_OPTIONS,
-    "oracle_mpc": {"keep_elites"} | _INT_OPTIONS | _BOOL_OPTIONS,
+    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites", "action_limit", "step_weights"} | _INT_OPTIONS | _BOOL_OPTIONS,
+    "oracle_mpc": {"keep_elites", "action_limit"} | _INT_OPTIONS | _BOOL_OPTIONS,
     "servo": {"tracker"},
 }
 
@@ -64,7 +64,14 @@ class MethodSpec:
     def label(self) -> str:
         if not self.options:
             return self.kind
-        return f"{self.kind}[{';'.join(f'{k}={v}' for k, v in self.options)}]"
+        return f"{self.kind}[{';'.join(f'{k}={_format_option(v)}' for k, v in self.options)}]"
+
+
+def _format_option(value: Any) -> str:
+    """An option value as the method spec writes it (lists ':'-separated)."""
+    if isinstance(value, tuple):
+        return ":".join(f"{v:g}" for v in value)
+    return str(value)
 
 
 def _parse_option(kind: str, key: str, value: str) -> Any:
@@ -83,6 +90,8 @@ def _parse_option(kind: str, key: str, value: str) -> Any:
             return value.lower() in ("true", "1")
         if key in _FLOAT_OPTIONS:
             return float(value)
+        if key == "step_weights":  # one weight per horizon step, ':'-separated: 0.5:0.5:1
+            return tuple(float(v) for v in value.split(":"))
     except ValueError:
         raise ValueError(f"methods: {kind}[{key}={value}]: bad value") from None
     if key == "cost" and value not in ("logprob", "distance"):
@@ -159,6 +168,7 @@ def make_controller(spec: MethodSpec, task: Task, predictor: Any, config: EvalCo
             cost=options.get("cost", config.cost),
             goal_sigma=options.get("goal_sigma", config.goal_sigma),
             eps=options.get("eps", 1e-12),
+            step_weights=options.get("step_weights"),
             schedule=schedule,
             seed=seed,
         )
