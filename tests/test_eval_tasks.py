@@ -96,13 +96,14 @@ def test_load_tasks_reports_missing_files_and_bad_json(tmp_path):
     assert load_tasks(good).name == "mine"
 
 
-def test_default_suite_matches_its_specification(env):
+@pytest.mark.parametrize("name", ["default", "tune"])
+def test_push_suites_match_their_specification(env, name):
     """10 novel-object pushes, 4-6 px from the goal, the pusher 5-8 cm behind the object
-    w.r.t. the goal direction (within 40 degrees)."""
+    w.r.t. the goal direction (within 40 degrees); "tune" is built the same way."""
     from vfmpc.sim import classify_object
 
-    suite = load_tasks("default")
-    assert suite.name == "default" and len(suite.tasks) == 10 and suite.image_size == 64
+    suite = load_tasks(name)
+    assert suite.name == name and len(suite.tasks) == 10 and suite.image_size == 64
     assert len({t.robot for t in suite.tasks}) == 10
     for task in suite.tasks:
         for obj in task.objects:
@@ -119,6 +120,12 @@ def test_default_suite_matches_its_specification(env):
         assert 0.05 - 1e-3 <= np.linalg.norm(behind) <= 0.08 + 1e-3, task.name
         cos = behind @ direction / np.linalg.norm(behind) / np.linalg.norm(direction)
         assert math.degrees(math.acos(np.clip(cos, -1, 1))) <= 40.5, task.name
+
+
+def test_tune_suite_is_disjoint_from_the_test_suite():
+    default, tune = load_tasks("default"), load_tasks("tune")
+    scenes = {json.dumps(t.objects, sort_keys=True) for t in default.tasks}
+    assert not scenes & {json.dumps(t.objects, sort_keys=True) for t in tune.tasks}
 
 
 def test_rotate_suite_asks_for_rotations(env):
@@ -139,5 +146,5 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
     from vfmpc.eval.tasks import TASKS_DIR
 
     assert main(["--out", str(tmp_path)]) == 0
-    for name in ("default", "rotate"):
+    for name in ("default", "rotate", "tune"):
         assert (tmp_path / f"{name}.json").read_text() == (TASKS_DIR / f"{name}.json").read_text()

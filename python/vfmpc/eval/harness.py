@@ -414,7 +414,7 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", default="default", help="task file, or a built-in suite: default, rotate")
+    parser.add_argument("--tasks", default="default", help="task file, or a built-in suite: default, rotate, tune")
     parser.add_argument(
         "--methods",
         default=",".join(METHODS),
