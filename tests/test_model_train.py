@@ -117,6 +117,33 @@ def test_resume_extends_a_finished_run(tmp_path, train_set, val_set):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_fine_tuning_starts_from_the_given_weights(tmp_path, train_set, val_set):
+    """init_from loads the weights into a new run (step 0, fresh optimiser), which then trains
+    on at its own learning rate; mismatched model flags are refused."""
+    base = tmp_path / "base"
+    train(base, CONFIG, settings(steps=8), train_set, val_set, progress=False)
+    start = weights(base / "model.pt")
+    tuned = tmp_path / "tuned"
+    # Another seed than the base run: without init_from this run would start elsewhere.
+    train(tuned, CONFIG, settings(steps=3, lr=1e-4, seed=1, init_from=str(base / "model.pt")), train_set, val_set,
+          progress=False)
+    payload = read_checkpoint(tuned / "checkpoint.pt")
+    assert payload["step"] == 3 and payload["train"]["init_from"] == str(base / "model.pt")
+    after = weights(tuned / "model.pt")
+    moved = max(float((after[k] - start[k]).abs().max()) for k in start)
+    # The same run without init_from starts from seed 1's random init and stays far away.
+    fresh = tmp_path / "fresh"
+    train(fresh, CONFIG, settings(steps=3, lr=1e-4, seed=1), train_set, val_set, progress=False)
+    far = max(float((weights(fresh / "model.pt")[k] - start[k]).abs().max()) for k in start)
+    assert 0.0 < moved < 0.05 * far, (moved, far)
+    with pytest.raises(CheckpointError, match="init_from"):
+        train(tmp_path / "bad", CDNAConfig(image_size=SIZE, width=0.5), settings(steps=2, init_from=str(base / "model.pt")),
+              train_set, val_set, progress=False)
+    with pytest.raises(FileNotFoundError):
+        train(tmp_path / "missing", CONFIG, settings(steps=2, init_from=str(tmp_path / "nope.pt")), train_set, val_set,
+              progress=False)
+
+
 def test_data_order_is_a_seeded_permutation_per_epoch():
     seen = [i for step in range(5) for i in global_batch_indices(step, 20, 4, seed=3)]
     assert sorted(seen) == list(range(20))

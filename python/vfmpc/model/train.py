@@ -42,6 +42,7 @@ from vfmpc.model.checkpoint import (
     atomic_torch_save,
     load_model_state,
     read_checkpoint,
+    resolve_checkpoint,
     save_weights,
 )
 from vfmpc.model.metrics import score_rollout
@@ -74,6 +75,8 @@ class TrainSettings:
     workers: int = 0
     max_minutes: float | None = None
     world_size: int = 1
+    # Weights a new run starts from (fine-tuning: fresh optimiser, step 0); None: random init.
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch", "checkpoint_every", "val_every"):
@@ -310,6 +313,15 @@ def train(
     model = CDNA(config).to(dev)
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
     start_step, elapsed_before = 0, 0.0
+    if settings.init_from is not None and not resume:
+        init_path = resolve_checkpoint(settings.init_from)
+        init = read_checkpoint(init_path)
+        if init["config"] != config:
+            raise CheckpointError(
+                f"init_from: {init_path} has model config {init['config'].to_dict()}, this run {config.to_dict()}"
+            )
+        load_model_state(model, init["model"], init_path)
+        model.to(dev)
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
@@ -474,6 +486,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transform", choices=("cdna", "dna"), default="cdna")
     parser.add_argument("--kernel-norm", choices=("relu", "softmax"), default="relu")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--init", default=None, metavar="CHECKPOINT",
+                        help="start a new run from these weights (a path or 'default'): fine-tuning with a "
+                        "fresh optimiser from step 0; the model flags must match them")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--ss-k", type=float, default=400.0,
@@ -503,7 +518,7 @@ def run(args: argparse.Namespace) -> int:
             steps=args.steps, batch=args.batch, seq_len=args.seq_len, lr=args.lr, seed=args.seed, ss_k=args.ss_k,
             state_loss_weight=args.state_loss_weight, checkpoint_every=args.checkpoint_every,
             val_every=args.val_every, val_sequences=args.val_sequences, workers=args.workers,
-            max_minutes=args.max_minutes, world_size=ranks.world,
+            max_minutes=args.max_minutes, world_size=ranks.world, init_from=args.init,
         )
         # Training windows start at every frame; validation takes non-overlapping windows.
         train_set = PushDataset(args.data, args.seq_len, split="train", val_fraction=args.val_fraction,
