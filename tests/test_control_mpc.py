@@ -245,3 +245,31 @@ def test_action_limit_and_step_weights_are_validated():
     with pytest.raises(ValueError, match="step_weights"):
         VisualMPC(predictor, step_weights=[1.0, 1.0])
     assert VisualMPC(predictor, action_limit=1.0).planner.high == [1.0, 1.0]
+
+
+def test_neighbourhood_scores_the_mean_over_five_points_per_pixel():
+    """neighbourhood=r scores each designated pixel and the 4 points r px away against goals
+    shifted alike, averaged: the same as score_cdna on those points with weights 1/5."""
+    from vfmpc import score_cdna
+
+    start = np.array([[16.0, 16.0], [10.0, 20.0]])
+    goal = start + np.array([[2.0, -1.0], [1.0, 2.0]])
+    predictor = ShiftPredictor()
+    world = ShiftWorld(start[0])
+    mpc = VisualMPC(predictor, neighbourhood=2.0, seed=1)
+    assert VisualMPC(predictor).neighbourhood == 2.0  # the default
+    obs = world.observe()
+    mpc.reset(None, obs, start, goal, WorldTracker(world))
+    mpc._begin_step(None, obs)
+    mpc._timing = {k: 0.0 for k in ("model_s", "scoring_s", "flow_s", "flow_wait_s")}
+    actions = np.random.default_rng(0).uniform(-0.5, 0.5, (12, 3, 2)).astype(np.float32)
+    got, _ = mpc._score(actions, 0)
+    pred = predictor.predict_flows(np.stack([obs["image"]] * 2), np.zeros((2, 3), np.float32), actions)
+    offsets = [(0, 0), (2, 0), (-2, 0), (0, 2), (0, -2)]
+    points = np.array([p + o for p in start for o in offsets], np.float64)
+    goals = np.array([g + o for g in goal for o in offsets], np.float64)
+    want = score_cdna(pred.kernels, pred.masks, points, goals, pixel_weights=np.full(10, 0.2))
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="neighbourhood"):
+            VisualMPC(predictor, neighbourhood=bad)

@@ -36,6 +36,13 @@ class VisualMPC(CEMController):
     goal_sigma: > 0 scores a Gaussian neighbourhood of the goal instead of its single pixel.
     eps: floor inside the logarithm.
     pixel_weights, step_weights: passed to ``score_cdna``.
+    neighbourhood: > 0 also scores the four points ``neighbourhood`` pixels above, below, left
+        and right of each designated pixel, each against its goal shifted by the same offset,
+        and averages the five (each designated pixel keeps its total weight). They move with
+        the designated pixel on its object, and the mean over a small patch is less exposed to
+        one pixel's prediction error; 0 scores the designated pixels alone (the paper). The
+        default 2 px was chosen on the ``tune`` suite (final/initial 0.38 -> 0.31, 3 repeats;
+        on the held-out ``default`` suite 0.27 either way).
     schedule: ``CEMSchedule`` (paper defaults); the keyword arguments ``horizon``,
         ``first_iterations``, ``first_samples``, ``elites``, ``replan_iterations``,
         ``replan_samples``, ``tie_actions``, ``warm_start`` override single fields.
@@ -59,6 +66,7 @@ class VisualMPC(CEMController):
         overlap_tracking: bool = True,
         record: bool = True,
         seed: int = 0,
+        neighbourhood: float = 2.0,
         **schedule_overrides: Any,
     ):
         if cost not in COSTS:
@@ -88,6 +96,9 @@ class VisualMPC(CEMController):
                 f"step_weights: expected one weight per horizon step ({base.horizon}), "
                 f"got shape {self.step_weights.shape}"
             )
+        if not np.isfinite(neighbourhood) or neighbourhood < 0:
+            raise ValueError(f"neighbourhood: expected a finite radius >= 0 in pixels, got {neighbourhood!r}")
+        self.neighbourhood = float(neighbourhood)
         self.overlap_tracking = bool(overlap_tracking)
         self.record = bool(record)
         self._pool: ThreadPoolExecutor | None = None
@@ -145,15 +156,16 @@ class VisualMPC(CEMController):
             self._timing["flow_wait_s"] += time.perf_counter() - tic
             self._timing["flow_s"] += self.tracker.last_update_s
         tic = time.perf_counter()
+        pixels, goals, pixel_weights = self._scored_points()
         scores = score_cdna(
             pred.kernels,
             pred.masks,
-            self.pixels,
-            self.goals,
+            pixels,
+            goals,
             cost=self.cost,
             eps=self.eps,
             goal_sigma=self.goal_sigma,
-            pixel_weights=self.pixel_weights,
+            pixel_weights=pixel_weights,
             step_weights=self.step_weights,
         )
         self._timing["scoring_s"] += time.perf_counter() - tic
@@ -161,6 +173,18 @@ class VisualMPC(CEMController):
         if self.record:
             extra = {"images": pred.images, "kernels": pred.kernels, "masks": pred.masks}
         return scores, extra
+
+    def _scored_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The points scored: each designated pixel, and its neighbourhood (5 per pixel)."""
+        r = self.neighbourhood
+        if r <= 0:
+            return self.pixels, self.goals, self.pixel_weights
+        offsets = np.array([[0.0, 0.0], [r, 0.0], [-r, 0.0], [0.0, r], [0.0, -r]])
+        n = len(offsets)
+        pixels = np.clip((self.pixels[:, None] + offsets).reshape(-1, 2), 0.0, self.image_size - 1.0)
+        goals = np.clip((self.goals[:, None] + offsets).reshape(-1, 2), 0.0, self.image_size - 1.0)
+        base = self.pixel_weights if self.pixel_weights is not None else np.ones(len(self.pixels))
+        return pixels, goals, np.repeat(base / n, n)
 
     def _record(self, best: _Best) -> PlanRecord:
         record = PlanRecord(self.t, best.actions, best.score, self.pixels.copy())

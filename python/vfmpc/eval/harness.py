@@ -45,9 +45,9 @@ METHODS = ("initial", "random", "move_to_goal", "servo", "visual_mpc", "oracle_m
 _TRACKED = ("servo", "visual_mpc")
 _INT_OPTIONS = {n for n in CEMSchedule.__dataclass_fields__ if CEMSchedule.__dataclass_fields__[n].type == "int"}
 _BOOL_OPTIONS = {"tie_actions", "warm_start", "still_candidate"}
-_FLOAT_OPTIONS = {"goal_sigma", "eps", "keep_elites", "action_limit"}
+_FLOAT_OPTIONS = {"goal_sigma", "eps", "keep_elites", "action_limit", "neighbourhood"}
 _METHOD_OPTIONS = {
-    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites", "action_limit", "step_weights"} | _INT_OPTIONS | _BOOL_OPTIONS,
+    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites", "action_limit", "step_weights", "neighbourhood"} | _INT_OPTIONS | _BOOL_OPTIONS,
     "oracle_mpc": {"keep_elites", "action_limit"} | _INT_OPTIONS | _BOOL_OPTIONS,
     "servo": {"tracker"},
 }
@@ -163,14 +163,15 @@ def make_controller(spec: MethodSpec, task: Task, predictor: Any, config: EvalCo
     if spec.kind == "visual_mpc":
         if predictor is None:
             raise ValueError("checkpoint: visual_mpc needs a video prediction model")
+        # Options the method spec leaves out keep VisualMPC's own defaults.
+        passed = {k: options[k] for k in ("eps", "step_weights", "neighbourhood") if k in options}
         return VisualMPC(
             predictor,
             cost=options.get("cost", config.cost),
             goal_sigma=options.get("goal_sigma", config.goal_sigma),
-            eps=options.get("eps", 1e-12),
-            step_weights=options.get("step_weights"),
             schedule=schedule,
             seed=seed,
+            **passed,
         )
     raise ValueError(f"methods: unknown method {spec.kind!r}")
 
