@@ -177,3 +177,27 @@ def test_report_merges_results_of_the_same_suite(tmp_path, capsys):
     other = tmp_path / "other.json"
     other.write_text(json.dumps({"suite": "rotate", "methods": {}}))
     assert harness.run(cli_args(report=[parts[0], other])) == 2
+
+
+def test_method_options_reach_the_controllers():
+    """Options in the spec set the controller; options left out keep its own defaults."""
+
+    class Predictor:
+        image_size, action_dim = 64, 2
+
+        def predict_flows(self, images, states, actions):  # never called here
+            raise AssertionError
+
+    task = load_tasks("default").tasks[0]
+    config = EvalConfig()
+    tuned, plain, oracle = parse_methods(
+        "visual_mpc[neighbourhood=0;action_limit=0.3;step_weights=0:0:1],visual_mpc,oracle_mpc[action_limit=1]"
+    )
+    mpc = harness.make_controller(tuned, task, Predictor(), config, seed=0)
+    assert mpc.neighbourhood == 0.0 and mpc.schedule.action_limit == 0.3
+    assert mpc.planner.high == pytest.approx([0.3, 0.3]) and list(mpc.step_weights) == [0.0, 0.0, 1.0]
+    default = harness.make_controller(plain, task, Predictor(), config, seed=0)
+    assert default.neighbourhood == 2.0 and default.schedule.action_limit == 0.5 and default.step_weights is None
+    assert harness.make_controller(oracle, task, None, config, seed=0).planner.high == [1.0, 1.0]
+    with pytest.raises(ValueError, match="action_limit"):
+        harness.make_controller(parse_methods("visual_mpc[action_limit=2]")[0], task, Predictor(), config, seed=0)

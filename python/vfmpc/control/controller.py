@@ -101,7 +101,7 @@ class CEMSchedule:
     still_candidate: bool = False
     # Bound of every sampled action coordinate, a share of the env's full range [-1, 1]
     # (1.0: the full range, as the paper sampled its robot's). One full-range step moves a
-    # pushed object 2-4 px at 64x64, most of a task; the model under-predicts how far, so
+    # pushed object 2-4 px at 64x64, most of a task; where the model under-predicts how far,
     # full-range plans overshoot. Half-range steps let the loop correct: on the default suite
     # final/initial 0.56 -> 0.27 (docs/EVALUATION.md).
     action_limit: float = 0.5

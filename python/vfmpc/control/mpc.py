@@ -38,14 +38,15 @@ class VisualMPC(CEMController):
     pixel_weights, step_weights: passed to ``score_cdna``.
     neighbourhood: > 0 also scores the four points ``neighbourhood`` pixels above, below, left
         and right of each designated pixel, each against its goal shifted by the same offset,
-        and averages the five (each designated pixel keeps its total weight). They move with
-        the designated pixel on its object, and the mean over a small patch is less exposed to
-        one pixel's prediction error; 0 scores the designated pixels alone (the paper). The
+        and averages the five (each designated pixel keeps its total weight). Points this close
+        are taken to move with the designated pixel on its object, and the mean over a small
+        patch is less exposed to one pixel's prediction error; 0 scores the designated pixels alone (the paper). The
         default 2 px was chosen on the ``tune`` suite (final/initial 0.38 -> 0.31, 3 repeats;
         on the held-out ``default`` suite 0.27 either way).
-    schedule: ``CEMSchedule`` (paper defaults); the keyword arguments ``horizon``,
-        ``first_iterations``, ``first_samples``, ``elites``, ``replan_iterations``,
-        ``replan_samples``, ``tie_actions``, ``warm_start`` override single fields.
+    schedule: ``CEMSchedule`` (the paper's J, M, K, H; actions bounded to half the range);
+        keyword arguments named like its fields (``horizon``, ``first_iterations``,
+        ``first_samples``, ``elites``, ``replan_iterations``, ``replan_samples``,
+        ``tie_actions``, ``warm_start``, ``action_limit``, ...) override single fields.
     overlap_tracking: track on a worker thread while the model runs.
     record: keep the best plan's predicted frames and pixel distribution for GIFs.
     seed: CEM sampling seed.

@@ -47,7 +47,8 @@ _INT_OPTIONS = {n for n in CEMSchedule.__dataclass_fields__ if CEMSchedule.__dat
 _BOOL_OPTIONS = {"tie_actions", "warm_start", "still_candidate"}
 _FLOAT_OPTIONS = {"goal_sigma", "eps", "keep_elites", "action_limit", "neighbourhood"}
 _METHOD_OPTIONS = {
-    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites", "action_limit", "step_weights", "neighbourhood"} | _INT_OPTIONS | _BOOL_OPTIONS,
+    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites", "action_limit", "step_weights",
+                   "neighbourhood"} | _INT_OPTIONS | _BOOL_OPTIONS,
     "oracle_mpc": {"keep_elites", "action_limit"} | _INT_OPTIONS | _BOOL_OPTIONS,
     "servo": {"tracker"},
 }
