@@ -286,6 +286,14 @@ def _settings_dict(settings: TrainSettings) -> dict[str, Any]:
     return d
 
 
+def _check_model_config(payload: dict[str, Any], config: CDNAConfig, source: str) -> None:
+    """Weights from ``source`` fit this run only if they were trained with its model config."""
+    if payload["config"] != config:
+        raise CheckpointError(
+            f"{source}: model config {payload['config'].to_dict()} differs from this run's {config.to_dict()}"
+        )
+
+
 def train(
     out_dir: str | os.PathLike[str],
     config: CDNAConfig,
@@ -316,29 +324,21 @@ def train(
     if settings.init_from is not None and not resume:
         init_path = resolve_checkpoint(settings.init_from)
         init = read_checkpoint(init_path)
-        if init["config"] != config:
-            raise CheckpointError(
-                f"init_from: {init_path} has model config {init['config'].to_dict()}, this run {config.to_dict()}"
-            )
-        load_model_state(model, init["model"], init_path)
-        model.to(dev)
+        _check_model_config(init, config, f"init_from: {init_path}")
+        load_model_state(model, init["model"], init_path)  # copies into the tensors on `dev`
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
         payload = read_checkpoint(ckpt_path)
         if "optimizer" not in payload or "step" not in payload or "train" not in payload:
             raise CheckpointError(f"{ckpt_path}: a weights-only checkpoint cannot be resumed from")
-        if payload["config"] != config:
-            raise CheckpointError(
-                f"{ckpt_path}: model config {payload['config'].to_dict()} differs from this run's {config.to_dict()}"
-            )
+        _check_model_config(payload, config, str(ckpt_path))
         saved = payload["train"]
         now = _settings_dict(settings)
         diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in RESUME_KEYS if saved.get(k) != now[k]]
         if diff:
             raise CheckpointError(f"{ckpt_path}: training settings differ from the checkpoint ({'; '.join(diff)})")
         load_model_state(model, payload["model"], ckpt_path)
-        model.to(dev)
         try:
             optimiser.load_state_dict(payload["optimizer"])
         except (ValueError, KeyError) as e:
