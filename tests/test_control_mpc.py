@@ -233,7 +233,8 @@ def test_action_limit_bounds_every_sample_and_the_loop_still_arrives(cost):
     assert max(np.abs(a).max() for a in seen) <= 0.5 + 1e-6
     assert np.abs(np.stack(executed)).max() <= 0.5 + 1e-6
     # At most GAIN * 0.5 px per axis and step, so the 4 px column offset took >= 6 steps.
-    reached = int(np.argmax([np.abs(start[0, 1] + GAIN * np.cumsum(executed, 0)[i, 1] - goal[0, 1]) < 0.6 for i in range(12)]))
+    columns = start[0, 1] + GAIN * np.cumsum(executed, axis=0)[:, 1]
+    reached = int(np.argmax(np.abs(columns - goal[0, 1]) < 0.6))
     assert reached >= 5
 
 

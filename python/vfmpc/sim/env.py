@@ -21,6 +21,7 @@ from vfmpc.sim import objects as lib  # noqa: E402
 from vfmpc.sim.scene import (BIN_HALF, MAX_OBJECTS_PER_SCENE, PUSHER_LIMIT,  # noqa: E402
                              PUSHER_RADIUS, ObjectSpec, Scene, sample_scene)
 
+
 def _preload_triton() -> None:
     """Load triton (shipped with torch) before the first EGL context, if it is installed.
 
