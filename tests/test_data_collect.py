@@ -174,3 +174,37 @@ def test_cli_collect_and_preview(tmp_path, capsys):
 
     sheet = iio.imread(tmp_path / "p" / "preview.png")
     assert sheet.ndim == 3 and sheet.shape[0] >= 8 * 64 and sheet.shape[2] == 3
+
+
+def test_speed_range_scales_the_moves_and_is_part_of_the_settings(tmp_path):
+    slow = CollectConfig(**{**SMALL.__dict__, "speed": (0.1, 0.3)})
+    collect(SMALL, tmp_path / "default", workers=1, progress=False)
+    collect(slow, tmp_path / "slow", workers=1, progress=False)
+    manifest = json.loads((tmp_path / "default" / "collection.json").read_text())
+    assert "speed" not in manifest  # collections made before the setting still resume
+    assert json.loads((tmp_path / "slow" / "collection.json").read_text())["speed"] == [0.1, 0.3]
+
+    def moves(root):
+        actions = []
+        for path in shard_io.list_shards(root):
+            with h5py.File(path, "r") as f:
+                actions.append(f["actions"][()].reshape(-1, 2))
+        return np.concatenate(actions)
+
+    fast, short = np.abs(moves(tmp_path / "default")), np.abs(moves(tmp_path / "slow"))
+    assert fast.shape == short.shape
+    # the same targets (same seeds), scaled by 0.1-0.3 instead of 0.6-1.0, plus the same noise
+    assert np.median(np.linalg.norm(short, axis=1)) < 0.7 * np.median(np.linalg.norm(fast, axis=1))
+    with pytest.raises(ValueError, match="speed"):
+        collect(slow, tmp_path / "default", workers=1, progress=False)
+    with pytest.raises(ValueError, match="speed"):
+        CollectConfig(**{**SMALL.__dict__, "speed": (0.5, 0.2)}).validate()
+
+
+def test_cli_speed_must_be_a_range_in_unit_interval(tmp_path, capsys):
+    from vfmpc.cli import main
+
+    for bad in ("0.5", "0.8-0.2", "a-b", "0.1-1.5"):
+        with pytest.raises(SystemExit):
+            main(["collect", "--out", str(tmp_path), "--speed", bad, "--no-progress"])
+        assert "--speed" in capsys.readouterr().err

@@ -29,6 +29,7 @@ from vfmpc.data import shards as shard_io
 MAX_ATTEMPTS = 20
 MANIFEST = "collection.json"
 PUSHER_NEAR_OBJECT_PROB = 0.7
+DEFAULT_SPEED = (0.6, 1.0)
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,7 @@ class CollectConfig:
     episodes_per_shard: int = 25
     num_robots: int = 10
     lift: bool = False
+    speed: tuple[float, float] = DEFAULT_SPEED  # RandomPusher's per-step speed range
 
     def validate(self) -> None:
         from vfmpc.sim.objects import FAMILIES
@@ -52,7 +54,8 @@ class CollectConfig:
                   ("episodes_per_shard", self.episodes_per_shard >= 1),
                   ("num_robots", self.num_robots >= 1),
                   ("num_objects", 1 <= self.num_objects[0] <= self.num_objects[1]
-                   <= MAX_OBJECTS_PER_SCENE)]
+                   <= MAX_OBJECTS_PER_SCENE),
+                  ("speed", len(self.speed) == 2 and 0.0 <= self.speed[0] <= self.speed[1] <= 1.0)]
         for name, ok in checks:
             if not ok:
                 raise ValueError(f"{name}: invalid value {getattr(self, name)!r}")
@@ -70,6 +73,9 @@ class CollectConfig:
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["num_objects"] = list(self.num_objects)
+        d["speed"] = [float(v) for v in self.speed]
+        if self.speed == DEFAULT_SPEED:
+            del d["speed"]  # manifests written before the setting existed stay valid
         return d
 
 
@@ -101,7 +107,7 @@ def run_episode(env, cfg: CollectConfig, index: int, robot: int | None = None
         scene = sample_scene(rng, cfg.family, n, robot,
                              pusher_near_object_prob=PUSHER_NEAR_OBJECT_PROB)
         obs, info = env.reset(seed=seed_value, options={"scene": scene})
-        policy = RandomPusher(rng)
+        policy = RandomPusher(rng, speed=cfg.speed)
         images = [obs["image"]]
         states = [obs["state"]]
         poses = [info["object_poses"]]
@@ -289,6 +295,16 @@ def _num_objects(text: str) -> tuple[int, int]:
     return parts[0], parts[1]
 
 
+def _speed(text: str) -> tuple[float, float]:
+    try:
+        parts = [float(p) for p in text.split("-")]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected LO-HI, got {text!r}") from exc
+    if len(parts) != 2 or not 0.0 <= parts[0] <= parts[1] <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected LO-HI with 0 <= LO <= HI <= 1, got {text!r}")
+    return parts[0], parts[1]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder for the shards")
     parser.add_argument("--episodes", type=int, default=200)
@@ -305,6 +321,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robots", type=int, default=10,
                         help="camera poses: robot ids drawn from range(ROBOTS)")
     parser.add_argument("--lift", action="store_true", help="3-D actions with a lift axis")
+    parser.add_argument("--speed", type=_speed, default=DEFAULT_SPEED,
+                        help="LO-HI: each step's move is scaled by a factor drawn from this "
+                             "range (default 0.6-1.0)")
     parser.add_argument("--preview", action="store_true",
                         help="only write OUT/preview.png, a contact sheet of sample frames "
                              "(train and novel objects, several robot ids)")
@@ -323,7 +342,7 @@ def run(args: argparse.Namespace) -> int:
                         family=args.objects, image_size=args.image_size,
                         num_objects=tuple(args.num_objects),
                         episodes_per_shard=args.episodes_per_shard, num_robots=args.robots,
-                        lift=args.lift)
+                        lift=args.lift, speed=tuple(args.speed))
     try:
         totals = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress)
     except BrokenProcessPool as exc:

@@ -29,12 +29,22 @@ def moved_objects(before: np.ndarray, after: np.ndarray, min_shift: float = 0.00
 
 
 class RandomPusher:
-    """Biased random pushes; ``action(env)`` returns the next action in [-1, 1]."""
+    """Biased random pushes; ``action(env)`` returns the next action in [-1, 1].
+
+    ``speed`` (LO, HI): each step's commanded move is scaled by a factor drawn uniformly from
+    it (before the noise). The default (0.6, 1.0) made the shipped data set, where only ~16 %
+    of the steps stay inside the planner's default half-range box; a lower LO spends more of
+    the data on the short moves the planner makes.
+    """
 
     def __init__(self, rng: np.random.Generator, toward_object_prob: float = 0.85,
                  keep_focus_prob: float = 0.85, action_noise: float = 0.25,
-                 lift_prob: float = 0.1) -> None:
+                 lift_prob: float = 0.1, speed: tuple[float, float] = (0.6, 1.0)) -> None:
+        lo, hi = speed
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"speed: expected 0 <= LO <= HI <= 1, got {speed!r}")
         self.rng = rng
+        self.speed = (float(lo), float(hi))
         self.toward_object_prob = toward_object_prob
         self.keep_focus_prob = keep_focus_prob
         self.action_noise = action_noise
@@ -67,7 +77,7 @@ class RandomPusher:
         norm = float(np.linalg.norm(delta))
         if norm > 1.0:  # full speed towards the target, not just along the larger axis
             delta /= norm
-        delta = delta * self.rng.uniform(0.6, 1.0) + self.rng.normal(0.0, self.action_noise, size=2)
+        delta = delta * self.rng.uniform(*self.speed) + self.rng.normal(0.0, self.action_noise, size=2)
         action = np.clip(delta, -1.0, 1.0)
         if env.lift:
             lift = 1.0 if self.rng.random() < self.lift_prob else -1.0
