@@ -17,7 +17,7 @@ from vfmpc.data import PushDataset
 from vfmpc.model import CDNA, CDNAConfig, CheckpointError, load_model, load_predictor
 from vfmpc.model.checkpoint import atomic_torch_save, read_checkpoint
 from vfmpc.model.metrics import score_rollout
-from vfmpc.model.train import TrainSettings, global_batch_indices, train
+from vfmpc.model.train import TrainSettings, global_batch_indices, moved_pixels, train
 
 from model_synthetic import write_shards
 
@@ -160,6 +160,16 @@ def test_resume_refuses_mismatches(tmp_path, train_set, val_set):
         train(tmp_path, CONFIG, settings(steps=4, batch=2), train_set, val_set, resume=True, progress=False)
     with pytest.raises(FileNotFoundError, match="checkpoint"):
         train(tmp_path / "empty", CONFIG, settings(steps=4), train_set, val_set, resume=True, progress=False)
+    with pytest.raises(CheckpointError, match="motion_weight"):
+        train(tmp_path, CONFIG, settings(steps=4, motion_weight=5.0), train_set, val_set, resume=True, progress=False)
+    # A checkpoint written before motion_weight existed was trained with plain L2 (weight 0).
+    payload = read_checkpoint(tmp_path / "checkpoint.pt")
+    del payload["train"]["motion_weight"]
+    payload["config"] = payload["config"].to_json()  # as written to disk
+    old = tmp_path / "old"
+    old.mkdir()
+    atomic_torch_save(payload, old / "checkpoint.pt")
+    assert train(old, CONFIG, settings(steps=3), train_set, val_set, resume=True, progress=False).step == 3
     weights_only = tmp_path / "w"
     weights_only.mkdir()
     (weights_only / "checkpoint.pt").write_bytes((tmp_path / "model.pt").read_bytes())
@@ -229,3 +239,28 @@ def test_ddp_two_processes_keep_identical_weights_equal_to_one_process(tmp_path,
     assert any(not torch.equal(a[k], init[k]) for k in a)  # it trained
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=2e-5, rtol=1e-4)
+
+
+def test_moved_pixels_mark_what_changed_since_the_previous_true_frame():
+    images = torch.zeros(1, 5, 3, 4, 4)
+    images[0, 3, 1, 2, 2] = 0.5      # appears at frame 3 (the second predicted frame) ...
+    images[0, 4, 1, 2, 2] = 0.5      # ... and stays: frame 4 has no change there
+    images[0, 4, 0, 0, 0] = 0.01     # below the threshold: render noise, not motion
+    moved = moved_pixels(images)
+    assert moved.shape == (1, 3, 1, 4, 4)
+    expected = torch.zeros(1, 3, 1, 4, 4)
+    expected[0, 1, 0, 2, 2] = 1.0
+    assert torch.equal(moved, expected)
+
+
+def test_motion_weight_changes_the_fit_and_is_validated(tmp_path, train_set, val_set):
+    plain = train(tmp_path / "plain", CONFIG, settings(steps=3), train_set, val_set, progress=False)
+    weighted = train(tmp_path / "weighted", CONFIG, settings(steps=3, motion_weight=10.0), train_set, val_set,
+                     progress=False)
+    assert plain.step == weighted.step == 3
+    a, b = weights(tmp_path / "plain" / "model.pt"), weights(tmp_path / "weighted" / "model.pt")
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    assert read_checkpoint(tmp_path / "weighted" / "checkpoint.pt")["train"]["motion_weight"] == 10.0
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="motion_weight"):
+            settings(motion_weight=bad)

@@ -57,7 +57,9 @@ LOG_FIELDS = [
     "lr", "elapsed_s", "val_mse", "val_psnr_h3", "val_copy_psnr_h3", "val_ssim_h3",
 ]
 # Settings that must agree between a checkpoint and a resumed run for exact continuation.
-RESUME_KEYS = ("seed", "batch", "seq_len", "lr", "ss_k", "state_loss_weight", "world_size")
+RESUME_KEYS = ("seed", "batch", "seq_len", "lr", "ss_k", "state_loss_weight", "world_size", "motion_weight")
+# Settings added later: a checkpoint without them was trained with these values.
+RESUME_DEFAULTS = {"motion_weight": 0.0}
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,10 @@ class TrainSettings:
     world_size: int = 1
     # Weights a new run starts from (fine-tuning: fresh optimiser, step 0); None: random init.
     init_from: str | None = None
+    # Extra weight on the pixels that changed since the previous true frame (W in 1 + W*moved):
+    # a pushed object is a few dozen of 4,096 pixels, and a plain L2 loss barely sees
+    # whether the model moved it, which is all a pixel-goal planner asks of the model.
+    motion_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch", "checkpoint_every", "val_every"):
@@ -91,6 +97,8 @@ class TrainSettings:
             raise ValueError(f"ss_k must be positive (or inf), got {self.ss_k!r}")
         if not self.state_loss_weight >= 0:
             raise ValueError(f"state_loss_weight must be >= 0, got {self.state_loss_weight!r}")
+        if not (math.isfinite(self.motion_weight) and self.motion_weight >= 0):
+            raise ValueError(f"motion_weight must be a finite value >= 0, got {self.motion_weight!r}")
         if self.workers < 0 or self.val_sequences < 0:
             raise ValueError("workers and val_sequences must be >= 0")
         if self.max_minutes is not None and not self.max_minutes > 0:
@@ -158,6 +166,16 @@ def to_batch(sample: dict[str, Any], device: torch.device) -> tuple[torch.Tensor
     states = torch.as_tensor(sample["states"], dtype=torch.float32).to(device)
     actions = torch.as_tensor(sample["actions"], dtype=torch.float32).to(device)
     return images, states, actions
+
+
+MOVED_THRESHOLD = 0.02  # per channel, images in [0, 1]: above render noise, below any real move
+
+
+def moved_pixels(images: torch.Tensor) -> torch.Tensor:
+    """[B, T-2, 1, H, W] float: 1 where a predicted frame's true pixel differs from the true
+    frame before it (where something moved to or from), from images [B, T, 3, H, W]."""
+    change = (images[:, CONTEXT_FRAMES:] - images[:, CONTEXT_FRAMES - 1:-1]).abs().amax(dim=2, keepdim=True)
+    return (change > MOVED_THRESHOLD).to(images.dtype)
 
 
 def infer_model_dims(dataset: Dataset) -> tuple[int, int, int]:
@@ -335,6 +353,7 @@ def train(
         _check_model_config(payload, config, str(ckpt_path))
         saved = payload["train"]
         now = _settings_dict(settings)
+        saved = {**RESUME_DEFAULTS, **saved}
         diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in RESUME_KEYS if saved.get(k) != now[k]]
         if diff:
             raise CheckpointError(f"{ckpt_path}: training settings differ from the checkpoint ({'; '.join(diff)})")
@@ -403,9 +422,14 @@ def train(
             outputs = net(images, states, actions, chooser)
             pred_images = torch.stack([o.image for o in outputs], dim=1)
             pred_states = torch.stack([o.state for o in outputs], dim=1)
-            image_loss = torch.mean((pred_images - images[:, CONTEXT_FRAMES:]) ** 2)
+            squared = (pred_images - images[:, CONTEXT_FRAMES:]) ** 2
+            image_loss = torch.mean(squared)
             state_loss = torch.mean((pred_states - states[:, CONTEXT_FRAMES:]) ** 2)
-            loss = image_loss + settings.state_loss_weight * state_loss
+            fit_loss = image_loss
+            if settings.motion_weight > 0:
+                weight = 1.0 + settings.motion_weight * moved_pixels(images)
+                fit_loss = torch.sum(squared * weight) / (torch.sum(weight) * squared.shape[2])
+            loss = fit_loss + settings.state_loss_weight * state_loss
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at step {step}")
             optimiser.zero_grad(set_to_none=True)
@@ -494,6 +518,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ss-k", type=float, default=400.0,
                         help="scheduled-sampling k of k/(k+exp(step/k)); 'inf' always feeds the ground truth")
     parser.add_argument("--state-loss-weight", type=float, default=0.1)
+    parser.add_argument("--motion-weight", type=float, default=0.0,
+                        help="W: pixels that changed since the previous true frame weigh 1+W in the "
+                        "image loss (default 0: plain L2)")
     parser.add_argument("--checkpoint-every", type=int, default=200)
     parser.add_argument("--val-every", type=int, default=200)
     parser.add_argument("--val-sequences", type=int, default=128, help="validation sequences scored at each validation")
@@ -519,6 +546,7 @@ def run(args: argparse.Namespace) -> int:
             state_loss_weight=args.state_loss_weight, checkpoint_every=args.checkpoint_every,
             val_every=args.val_every, val_sequences=args.val_sequences, workers=args.workers,
             max_minutes=args.max_minutes, world_size=ranks.world, init_from=args.init,
+            motion_weight=args.motion_weight,
         )
         # Training windows start at every frame; validation takes non-overlapping windows.
         train_set = PushDataset(args.data, args.seq_len, split="train", val_fraction=args.val_fraction,
