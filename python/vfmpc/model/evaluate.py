@@ -134,16 +134,46 @@ def write_gifs(model: CDNA, dataset: Any, out_dir: Path, count: int, device: tor
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", default="default", help="checkpoint path, or 'default' for the shipped one")
-    parser.add_argument("--data", required=True, help="directory of collected HDF5 shards")
+    parser.add_argument("--checkpoint", default="default", help="checkpoint path, or 'default' for the shipped one "
+                        "(with --tasks: a comma-separated list, scored on the same rollouts)")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", help="directory of collected HDF5 shards: image scores (PSNR, SSIM)")
+    source.add_argument("--tasks", help="task file or built-in suite (default, rotate, tune): designated-pixel "
+                        "motion scores along scripted pushes (vfmpc.eval.motion)")
     parser.add_argument("--json", required=True, help="where to write the scores as JSON")
     parser.add_argument("--gif", default=None, help="directory for prediction GIFs")
     parser.add_argument("--gif-count", type=int, default=4, help="sequences to draw with --gif")
-    parser.add_argument("--horizons", default=",".join(map(str, DEFAULT_HORIZONS)), help="comma-separated (default 3,8)")
+    parser.add_argument("--horizons", default=",".join(map(str, DEFAULT_HORIZONS)), help="comma-separated (default 3,8); with --tasks the first (smallest) is the horizon")
     parser.add_argument("--split", choices=("all", "train", "val"), default="all")
     parser.add_argument("--max-sequences", type=int, default=None)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--device", default=None)
+
+
+def _write_json(path: str, result: dict[str, Any]) -> None:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out)
+
+
+def _run_motion(args: argparse.Namespace, horizon: int) -> int:
+    # The closed-loop side (simulator, servo) lives in vfmpc.eval; imported only here.
+    from vfmpc.eval.motion import format_motion_table, record_rollouts, score_motion
+    from vfmpc.eval.tasks import load_tasks
+    from vfmpc.model.predictor import load_predictor
+
+    checkpoints = [c.strip() for c in str(args.checkpoint).split(",") if c.strip()]
+    if not checkpoints:
+        raise ValueError("--checkpoint: expected at least one checkpoint")
+    predictors = {c: load_predictor(c, device=args.device) for c in checkpoints}
+    suite = load_tasks(args.tasks)
+    windows = record_rollouts(suite, horizon=horizon)
+    results = {c: score_motion(p, windows) for c, p in predictors.items()}
+    print(format_motion_table(results))
+    _write_json(args.json, {"tasks": str(args.tasks), "checkpoints": results})
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -153,6 +183,8 @@ def run(args: argparse.Namespace) -> int:
     horizons = parse_horizons(args.horizons)
     if args.batch < 1:
         raise ValueError(f"--batch must be positive, got {args.batch}")
+    if args.tasks is not None:
+        return _run_motion(args, horizons[0])
     device = choose_device(args.device)
     model, _ = load_model(args.checkpoint, device=device)
     seq_len = CONTEXT_FRAMES + max(horizons)
@@ -162,11 +194,7 @@ def run(args: argparse.Namespace) -> int:
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)
     print(format_table(result))
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
+    _write_json(args.json, result)
     if args.gif:
         paths = write_gifs(model, dataset, Path(args.gif), args.gif_count, device)
         print(f"wrote {len(paths)} GIFs to {args.gif}", file=sys.stderr)

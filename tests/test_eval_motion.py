@@ -1,0 +1,100 @@
+"""Designated-pixel motion scores (vfmpc.eval.motion, ``vfmpc model-eval --tasks``): the
+arithmetic on hand-made windows with a known flow, the scripted rollouts, the CLI."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from vfmpc.eval.motion import MotionWindow, record_rollouts, score_motion
+from vfmpc.eval.tasks import TaskSuite, load_tasks
+
+from test_control_mpc import GAIN, SIZE, ShiftPredictor
+
+
+class FrozenPredictor(ShiftPredictor):
+    """Predicts that nothing moves, whatever the action."""
+
+    def predict_flows(self, context_images, context_states, actions):
+        return super().predict_flows(context_images, context_states, np.zeros_like(actions))
+
+
+def window(start, true_move, actions) -> MotionWindow:
+    start = np.array([start], np.float64)
+    return MotionWindow("t", 0, np.zeros((2, SIZE, SIZE, 3), np.uint8), np.zeros((2, 3), np.float32),
+                        np.asarray(actions, np.float32), start, start + np.asarray(true_move, np.float64))
+
+
+H = 3
+PUSH = [[0.0, 1.0]] * H  # ShiftPredictor: GAIN px per step along +col -> 4.5 px in all
+WINDOWS = [
+    window([10.0, 10.0], [0.0, GAIN * H], PUSH),        # predicted exactly
+    window([16.0, 8.0], [0.0, 2 * GAIN * H], PUSH),     # truly twice as far: half predicted
+    window([20.0, 20.0], [0.2, 0.0], np.zeros((H, 2))),  # below min_motion: only in "all"
+]
+
+
+def test_scores_of_a_known_flow():
+    result = score_motion(ShiftPredictor(), WINDOWS)
+    moving, every = result["moving"], result["all"]
+    assert moving["windows"] == 2 and every["windows"] == 3 and result["horizon"] == H
+    assert moving["true_motion"] == pytest.approx(1.5 * GAIN * H)
+    assert moving["error"] == pytest.approx(GAIN * H / 2, abs=1e-4)  # 0 and 4.5 px
+    assert moving["motion_ratio"] == pytest.approx(GAIN * H * 2 / (3 * GAIN * H), abs=1e-5)
+    assert moving["lateral"] == pytest.approx(0.0, abs=1e-4)
+    assert moving["stay"] == pytest.approx(moving["true_motion"])
+    assert every["error"] == pytest.approx((0 + GAIN * H + 0.2) / 3, abs=1e-4)
+
+
+def test_a_model_that_predicts_no_motion_scores_like_staying_put():
+    result = score_motion(FrozenPredictor(), WINDOWS)
+    for part in ("moving", "all"):
+        assert result[part]["error"] == pytest.approx(result[part]["stay"], abs=1e-4)
+    assert result["moving"]["motion_ratio"] == pytest.approx(0.0, abs=1e-5)
+    with pytest.raises(ValueError, match="windows"):
+        score_motion(ShiftPredictor(), [])
+
+
+@pytest.fixture(scope="module")
+def short_suite() -> TaskSuite:
+    suite = load_tasks("default")
+    return dataclasses.replace(suite, tasks=tuple(dataclasses.replace(t, steps=5) for t in suite.tasks[:1]))
+
+
+def test_rollout_windows_chain_frames_and_ground_truth(short_suite):
+    windows = record_rollouts(short_suite, horizon=2)
+    assert [w.step for w in windows] == [0, 1, 2, 3]  # 5 steps, horizon 2
+    first = windows[0]
+    assert first.images.shape == (2, 64, 64, 3) and first.images.dtype == np.uint8
+    assert np.array_equal(first.images[0], first.images[1])  # frame 0 repeated, as VisualMPC does
+    assert first.actions.shape == (2, 2) and first.states.shape == (2, 3)
+    for a, b in zip(windows, windows[1:]):
+        assert np.array_equal(a.images[1], b.images[0])
+        np.testing.assert_array_equal(a.actions[1], b.actions[0])
+    for a, b in zip(windows, windows[2:]):
+        np.testing.assert_allclose(a.end, b.start)
+    # the servo pushes the object: its pixel moves over the rollout
+    assert np.linalg.norm(windows[-1].end - first.start) > 1.0
+    with pytest.raises(ValueError, match="horizon"):
+        record_rollouts(short_suite, horizon=0)
+
+
+def test_model_eval_tasks_scores_several_checkpoints_on_the_same_rollouts(tmp_path, short_suite, capsys):
+    from vfmpc.cli import main
+
+    tasks = tmp_path / "short.json"
+    tasks.write_text(json.dumps(short_suite.to_dict()))
+    out = tmp_path / "motion.json"
+    assert main(["model-eval", "--tasks", str(tasks), "--checkpoint", "default,default", "--horizons", "2",
+                 "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "ratio" in printed and "default" in printed
+    data = json.loads(out.read_text())
+    scores = data["checkpoints"]["default"]
+    assert scores["horizon"] == 2 and scores["all"]["windows"] == 4
+    assert np.isfinite(scores["all"]["error"])
+    with pytest.raises(SystemExit):
+        main(["model-eval", "--tasks", str(tasks), "--data", str(tmp_path), "--json", str(out)])
+    assert "not allowed with" in capsys.readouterr().err
