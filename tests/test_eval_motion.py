@@ -88,13 +88,17 @@ def test_model_eval_tasks_scores_several_checkpoints_on_the_same_rollouts(tmp_pa
     tasks.write_text(json.dumps(short_suite.to_dict()))
     out = tmp_path / "motion.json"
     assert main(["model-eval", "--tasks", str(tasks), "--checkpoint", "default,default", "--horizons", "2",
-                 "--json", str(out)]) == 0
+                 "--json", str(out), "--gif", str(tmp_path / "pics"), "--gif-count", "3"]) == 0
     printed = capsys.readouterr().out
     assert "ratio" in printed and "default" in printed
     data = json.loads(out.read_text())
     scores = data["checkpoints"]["default"]
     assert scores["horizon"] == 2 and scores["all"]["windows"] == 4
     assert np.isfinite(scores["all"]["error"])
+    import imageio.v3 as iio
+
+    sheet = iio.imread(tmp_path / "pics" / "motion.png")
+    assert sheet.shape[1] == 2 * 160 and sheet.shape[0] == 3 * (160 + 16)  # frame + 1 model, 3 rows
     with pytest.raises(SystemExit):
         main(["model-eval", "--tasks", str(tasks), "--data", str(tmp_path), "--json", str(out)])
     assert "not allowed with" in capsys.readouterr().err

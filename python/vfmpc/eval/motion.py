@@ -24,7 +24,7 @@ import numpy as np
 
 from vfmpc.eval.tasks import TaskSuite
 
-__all__ = ["MotionWindow", "record_rollouts", "score_motion", "format_motion_table"]
+__all__ = ["MotionWindow", "record_rollouts", "score_motion", "format_motion_table", "motion_sheet"]
 
 DEFAULT_HORIZON = 3
 MIN_MOTION_PX = 0.5
@@ -83,12 +83,17 @@ def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int
     return windows
 
 
-def _expected_positions(predictor: Any, window: MotionWindow) -> np.ndarray:
+def _predicted_maps(predictor: Any, window: MotionWindow) -> np.ndarray:
+    """The designated pixels' distributions after the window's actions, [P, h, w]."""
     from vfmpc import propagate_cdna
 
     pred = predictor.predict_flows(window.images, window.states, window.actions[None])
-    maps = np.asarray(propagate_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
-                                     np.asarray(window.start, np.float64)))[0]  # [P, h, w]
+    return np.asarray(propagate_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
+                                     np.asarray(window.start, np.float64)))[0]
+
+
+def _expected_positions(predictor: Any, window: MotionWindow) -> np.ndarray:
+    maps = _predicted_maps(predictor, window)
     h, w = maps.shape[1:]
     rows, cols = np.mgrid[:h, :w]
     mass = maps.sum(axis=(1, 2))
@@ -145,3 +150,25 @@ def format_motion_table(results: dict[str, dict[str, Any]]) -> str:
     lines.append(f"H = {first['horizon']} steps; moving: true motion >= {first['min_motion_px']:g} px; "
                  "ratio: predicted motion along the true one / true motion")
     return "\n".join(lines)
+
+
+def motion_sheet(predictors: dict[str, Any], windows: Sequence[MotionWindow], count: int = 6,
+                 panel: int = 160) -> np.ndarray:
+    """A picture of the ``count`` windows with the largest true motion: per row, the last
+    context frame (designated pixel red, where it truly went green), then for each predictor
+    its predicted distribution (zoomed) with the same two markers."""
+    from vfmpc.viz import contact_sheet, draw_markers, zoomed_heatmap, _upscale
+
+    if not windows:
+        raise ValueError("windows: nothing to draw")
+    order = sorted(windows, key=lambda w: -float(np.linalg.norm(w.end - w.start, axis=1).mean()))[:count]
+    tiles, labels = [], []
+    for w in order:
+        frame = w.images[1]
+        size = frame.shape[0]
+        tiles.append(draw_markers(_upscale(frame, panel), size, truth=w.start, goals=w.end))
+        labels.append(f"{w.task} step {w.step}: {np.linalg.norm(w.end - w.start, axis=1).mean():.1f} px")
+        for name, predictor in predictors.items():
+            tiles.append(zoomed_heatmap(_predicted_maps(predictor, w), frame, size, w.start, w.end, panel))
+            labels.append(name[-24:])
+    return contact_sheet(tiles, 1 + len(predictors), labels, panel)

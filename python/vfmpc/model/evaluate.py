@@ -141,7 +141,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--tasks", help="task file or built-in suite (default, rotate, tune): designated-pixel "
                         "motion scores along scripted pushes (vfmpc.eval.motion)")
     parser.add_argument("--json", required=True, help="where to write the scores as JSON")
-    parser.add_argument("--gif", default=None, help="directory for prediction GIFs")
+    parser.add_argument("--gif", default=None, help="directory for prediction GIFs (with --tasks: motion.png, "
+                        "the designated-pixel distributions of the largest pushes)")
     parser.add_argument("--gif-count", type=int, default=4, help="sequences to draw with --gif")
     parser.add_argument("--horizons", default=",".join(map(str, DEFAULT_HORIZONS)), help="comma-separated (default 3,8); with --tasks the first (smallest) is the horizon")
     parser.add_argument("--split", choices=("all", "train", "val"), default="all")
@@ -160,7 +161,7 @@ def _write_json(path: str, result: dict[str, Any]) -> None:
 
 def _run_motion(args: argparse.Namespace, horizon: int) -> int:
     # The closed-loop side (simulator, servo) lives in vfmpc.eval; imported only here.
-    from vfmpc.eval.motion import format_motion_table, record_rollouts, score_motion
+    from vfmpc.eval.motion import format_motion_table, motion_sheet, record_rollouts, score_motion
     from vfmpc.eval.tasks import load_tasks
     from vfmpc.model.predictor import load_predictor
 
@@ -173,6 +174,13 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
     results = {c: score_motion(p, windows) for c, p in predictors.items()}
     print(format_motion_table(results))
     _write_json(args.json, {"tasks": str(args.tasks), "checkpoints": results})
+    if args.gif:
+        import imageio.v3 as iio
+
+        out = Path(args.gif)
+        out.mkdir(parents=True, exist_ok=True)
+        iio.imwrite(out / "motion.png", motion_sheet(predictors, windows, count=args.gif_count))
+        print(f"wrote {out / 'motion.png'}", file=sys.stderr)
     return 0
 
 
