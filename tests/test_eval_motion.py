@@ -79,6 +79,10 @@ def test_rollout_windows_chain_frames_and_ground_truth(short_suite):
     assert np.linalg.norm(windows[-1].end - first.start) > 1.0
     with pytest.raises(ValueError, match="horizon"):
         record_rollouts(short_suite, horizon=0)
+    with pytest.raises(ValueError, match="speed"):
+        record_rollouts(short_suite, speed=0.0)
+    slow = record_rollouts(short_suite, horizon=2, speed=0.5)
+    np.testing.assert_allclose(slow[0].actions[0], 0.5 * first.actions[0], rtol=1e-6)  # same first step
 
 
 def test_model_eval_tasks_scores_several_checkpoints_on_the_same_rollouts(tmp_path, short_suite, capsys):

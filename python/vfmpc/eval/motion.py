@@ -44,14 +44,17 @@ class MotionWindow:
 
 
 def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int | None = None,
-                    env: Any = None) -> list[MotionWindow]:
-    """Scripted pushes on every task (servo, simulator pixel track); the scored windows."""
+                    env: Any = None, speed: float = 1.0) -> list[MotionWindow]:
+    """Scripted pushes on every task (servo, simulator pixel track); the scored windows.
+    ``speed`` scales the servo's actions (0.5: the planner's default half-range bound)."""
     from vfmpc.control import Servo
     from vfmpc.control.tracking import ground_truth_pixels, make_tracker
     from vfmpc.sim import PushEnv
 
     if not isinstance(horizon, (int, np.integer)) or horizon < 1:
         raise ValueError(f"horizon: expected a positive int, got {horizon!r}")
+    if not (np.isfinite(speed) and 0.0 < speed <= 1.0):
+        raise ValueError(f"speed: expected a share in (0, 1], got {speed!r}")
     size = suite.image_size
     env = env or PushEnv(image_size=size)
     windows: list[MotionWindow] = []
@@ -65,7 +68,7 @@ def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int
         truth = [start.copy()]
         actions: list[np.ndarray] = []
         for _ in range(steps or task.steps):
-            action = policy.act(env, obs)
+            action = np.asarray(policy.act(env, obs), np.float32) * np.float32(speed)
             obs, _, terminated, truncated, _ = env.step(action)
             actions.append(np.asarray(action, np.float32))
             images.append(np.asarray(obs["image"]).copy())

@@ -145,6 +145,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "the designated-pixel distributions of the largest pushes)")
     parser.add_argument("--gif-count", type=int, default=4, help="sequences to draw with --gif")
     parser.add_argument("--horizons", default=",".join(map(str, DEFAULT_HORIZONS)), help="comma-separated (default 3,8); with --tasks the first (smallest) is the horizon")
+    parser.add_argument("--rollout-speed", type=float, default=1.0,
+                        help="with --tasks: scale of the scripted pushes' actions (0.5: the planner's bound)")
     parser.add_argument("--split", choices=("all", "train", "val"), default="all")
     parser.add_argument("--max-sequences", type=int, default=None)
     parser.add_argument("--batch", type=int, default=32)
@@ -170,10 +172,10 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
         raise ValueError("--checkpoint: expected at least one checkpoint")
     predictors = {c: load_predictor(c, device=args.device) for c in checkpoints}
     suite = load_tasks(args.tasks)
-    windows = record_rollouts(suite, horizon=horizon)
+    windows = record_rollouts(suite, horizon=horizon, speed=args.rollout_speed)
     results = {c: score_motion(p, windows) for c, p in predictors.items()}
     print(format_motion_table(results))
-    _write_json(args.json, {"tasks": str(args.tasks), "checkpoints": results})
+    _write_json(args.json, {"tasks": str(args.tasks), "rollout_speed": args.rollout_speed, "checkpoints": results})
     if args.gif:
         import imageio.v3 as iio
 
