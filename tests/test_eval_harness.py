@@ -201,3 +201,20 @@ def test_method_options_reach_the_controllers():
     assert harness.make_controller(oracle, task, None, config, seed=0).planner.high == [1.0, 1.0]
     with pytest.raises(ValueError, match="action_limit"):
         harness.make_controller(parse_methods("visual_mpc[action_limit=2]")[0], task, Predictor(), config, seed=0)
+
+
+def test_final_error_splits_along_and_across_the_push():
+    start, goal = np.array([[10.0, 10.0]]), np.array([[10.0, 15.0]])
+    split = harness._along_across(start, goal, np.array([[11.0, 16.0]]))
+    assert split["final_along"] == pytest.approx(1.0)  # one pixel past the goal
+    assert abs(split["final_across"]) == pytest.approx(1.0)
+    short = harness._along_across(start, goal, np.array([[10.0, 13.5]]))
+    assert short["final_along"] == pytest.approx(-1.5) and short["final_across"] == pytest.approx(0.0)
+    assert harness._along_across(start, start, start) == {}  # no direction: nothing to split
+    from vfmpc.eval.report import format_table, summarize
+
+    records = [{"task": "t", "initial": 5.0, "final": 1.8, "final_flow": 1.8, "tracking_error_final": 0.1,
+                "tracking_error_max": 0.2, **s} for s in (split, short)]
+    summary = summarize({"m": records})
+    assert summary["methods"]["m"]["final_error_along"]["mean"] == pytest.approx(1.25)
+    assert "1.25 / 0.50" in format_table(summary)

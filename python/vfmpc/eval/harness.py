@@ -183,6 +183,23 @@ def _signed_angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(cross, float(a @ b))))
 
 
+def _along_across(start: np.ndarray, goals: np.ndarray, final: np.ndarray) -> dict[str, float]:
+    """The final error split along the start-to-goal direction (+: past the goal) and across
+    it (signed, px), averaged over the designated pixels: overshoot or a sideways slide."""
+    along, across = [], []
+    for s, g, f in zip(start, goals, final):
+        length = float(np.linalg.norm(g - s))
+        if length < 1e-9:
+            continue
+        u = (g - s) / length
+        e = f - g
+        along.append(float(e @ u))
+        across.append(float(e[1] * u[0] - e[0] * u[1]))
+    if not along:
+        return {}
+    return {"final_along": float(np.mean(along)), "final_across": float(np.mean(across))}
+
+
 @dataclass
 class EpisodeTrace:
     """Everything recorded along one episode (kept only when GIFs are written)."""
@@ -258,6 +275,7 @@ def run_episode(
         "actions": actions,
         "distance_per_step": distances,
         "steps": len(distances) - 1,
+        **_along_across(start, goals, truth),
         "truncated": bool(truncated),
         "wall_s": wall,
         "timings": controller.timings,

@@ -64,6 +64,9 @@ def summarize(
             "tracking_error_max": float(max((r["tracking_error_max"] for r in records), default=float("nan"))),
             "truncated": int(sum(bool(r.get("truncated")) for r in records)),
         }
+        if records and all("final_along" in r for r in records):
+            entry["final_error_along"] = _stats([abs(r["final_along"]) for r in records])
+            entry["final_error_across"] = _stats([abs(r["final_across"]) for r in records])
         rotation = [r for r in records if "angle_error_final_deg" in r]
         if rotation:
             entry["angle_error_final_deg"] = _stats([r["angle_error_final_deg"] for r in rotation])
@@ -84,7 +87,8 @@ def _pm(stats: Mapping[str, float]) -> str:
 def format_table(summary: Mapping[str, Any]) -> str:
     methods = summary["methods"]
     rotation = any("angle_error_final_deg" in m for m in methods.values())
-    header = ["method", "final dist (px, truth)", "flow estimate", "final/initial", "track err (px)"]
+    header = ["method", "final dist (px, truth)", "flow estimate", "final/initial", "along / across",
+              "track err (px)"]
     if rotation:
         header += ["angle err (deg)", "right way"]
     rows = []
@@ -94,6 +98,8 @@ def format_table(summary: Mapping[str, Any]) -> str:
             _pm(m["final_distance"]),
             _pm(m["final_distance_flow"]),
             f"{m['final_over_initial']:.2f}",
+            (f"{m['final_error_along']['mean']:.2f} / {m['final_error_across']['mean']:.2f}"
+             if "final_error_along" in m else "-"),
             f"{m['tracking_error_final']['mean']:.2f} (max {m['tracking_error_max']:.2f})",
         ]
         if rotation:
@@ -114,6 +120,7 @@ def format_table(summary: Mapping[str, Any]) -> str:
         n = first["final_distance"]["n"]
         lines.append(
             f"initial distance {_pm(first['initial_distance'])} px over {n} episodes; "
+            "along / across: mean |final error| along the start-to-goal line and across it; "
             "track err: optical-flow estimate vs ground truth at the last step (max over all steps)"
         )
     return "\n".join(lines)
