@@ -206,11 +206,15 @@ def test_method_options_reach_the_controllers():
 def test_final_error_splits_along_and_across_the_push():
     start, goal = np.array([[10.0, 10.0]]), np.array([[10.0, 15.0]])
     split = harness._along_across(start, goal, np.array([[11.0, 16.0]]))
-    assert split["final_along"] == pytest.approx(1.0)  # one pixel past the goal
-    assert abs(split["final_across"]) == pytest.approx(1.0)
+    assert split["final_along"] == [pytest.approx(1.0)]  # one pixel past the goal
+    assert [abs(v) for v in split["final_across"]] == [pytest.approx(1.0)]
     short = harness._along_across(start, goal, np.array([[10.0, 13.5]]))
-    assert short["final_along"] == pytest.approx(-1.5) and short["final_across"] == pytest.approx(0.0)
+    assert short["final_along"] == [pytest.approx(-1.5)] and short["final_across"] == [pytest.approx(0.0)]
     assert harness._along_across(start, start, start) == {}  # no direction: nothing to split
+    # Two ends pushed opposite ways, both ending 1 px short: the signed errors do not cancel.
+    ends = harness._along_across(np.array([[10.0, 10.0], [10.0, 20.0]]), np.array([[10.0, 5.0], [10.0, 25.0]]),
+                                 np.array([[10.0, 6.0], [10.0, 24.0]]))
+    assert ends["final_along"] == [pytest.approx(-1.0), pytest.approx(-1.0)]
     from vfmpc.eval.report import format_table, summarize
 
     records = [{"task": "t", "initial": 5.0, "final": 1.8, "final_flow": 1.8, "tracking_error_final": 0.1,
@@ -218,3 +222,5 @@ def test_final_error_splits_along_and_across_the_push():
     summary = summarize({"m": records})
     assert summary["methods"]["m"]["final_error_along"]["mean"] == pytest.approx(1.25)
     assert "1.25 / 0.50" in format_table(summary)
+    two = summarize({"m": [{**records[0], "final_along": [1.0, -3.0], "final_across": [0.5, -0.5]}]})
+    assert two["methods"]["m"]["final_error_along"]["mean"] == pytest.approx(2.0)

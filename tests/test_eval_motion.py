@@ -39,13 +39,26 @@ WINDOWS = [
 def test_scores_of_a_known_flow():
     result = score_motion(ShiftPredictor(), WINDOWS)
     moving, every = result["moving"], result["all"]
-    assert moving["windows"] == 2 and every["windows"] == 3 and result["horizon"] == H
+    assert moving["points"] == 2 and every["points"] == 3 and result["windows"] == 3 and result["horizon"] == H
     assert moving["true_motion"] == pytest.approx(1.5 * GAIN * H)
     assert moving["error"] == pytest.approx(GAIN * H / 2, abs=1e-4)  # 0 and 4.5 px
     assert moving["motion_ratio"] == pytest.approx(GAIN * H * 2 / (3 * GAIN * H), abs=1e-5)
     assert moving["lateral"] == pytest.approx(0.0, abs=1e-4)
     assert moving["stay"] == pytest.approx(moving["true_motion"])
     assert every["error"] == pytest.approx((0 + GAIN * H + 0.2) / 3, abs=1e-4)
+
+
+def test_sideways_and_backwards_predictions():
+    back = [[0.0, -1.0]] * H  # the model sends the pixel 4.5 px the other way
+    side = [[1.0, 0.0]] * H  # ... or 4.5 px across the true motion
+    true_move = [0.0, GAIN * H]
+    backwards = score_motion(ShiftPredictor(), [window([10.0, 16.0], true_move, back)])["moving"]
+    assert backwards["motion_ratio"] == pytest.approx(-1.0, abs=1e-4)
+    assert backwards["error"] == pytest.approx(2 * GAIN * H, abs=1e-3) and backwards["lateral"] == pytest.approx(0.0, abs=1e-3)
+    sideways = score_motion(ShiftPredictor(), [window([10.0, 10.0], true_move, side)])["moving"]
+    assert sideways["motion_ratio"] == pytest.approx(0.0, abs=1e-4)
+    assert sideways["lateral"] == pytest.approx(GAIN * H, abs=1e-3)
+    assert sideways["error"] == pytest.approx(np.hypot(GAIN * H, GAIN * H), abs=1e-3)
 
 
 def test_a_model_that_predicts_no_motion_scores_like_staying_put():
@@ -86,23 +99,35 @@ def test_rollout_windows_chain_frames_and_ground_truth(short_suite):
 
 
 def test_model_eval_tasks_scores_several_checkpoints_on_the_same_rollouts(tmp_path, short_suite, capsys):
+    import shutil
+
     from vfmpc.cli import main
+    from vfmpc.model.checkpoint import resolve_checkpoint
 
     tasks = tmp_path / "short.json"
     tasks.write_text(json.dumps(short_suite.to_dict()))
+    copy = tmp_path / "copy.pt"
+    shutil.copy(resolve_checkpoint("default"), copy)
     out = tmp_path / "motion.json"
-    assert main(["model-eval", "--tasks", str(tasks), "--checkpoint", "default,default", "--horizons", "2",
+    assert main(["model-eval", "--tasks", str(tasks), "--checkpoint", f"default,{copy}", "--horizons", "2",
                  "--json", str(out), "--gif", str(tmp_path / "pics"), "--gif-count", "3"]) == 0
     printed = capsys.readouterr().out
-    assert "ratio" in printed and "default" in printed
+    assert "ratio" in printed and "copy.pt" in printed
     data = json.loads(out.read_text())
-    scores = data["checkpoints"]["default"]
-    assert scores["horizon"] == 2 and scores["all"]["windows"] == 4
+    assert list(data["checkpoints"]) == ["default", str(copy)]
+    scores, again = data["checkpoints"]["default"], data["checkpoints"][str(copy)]
+    assert scores["horizon"] == 2 and scores["windows"] == 4 and scores["all"]["points"] == 4
     assert np.isfinite(scores["all"]["error"])
+    assert scores == again  # the same weights on the same rollouts
     import imageio.v3 as iio
 
     sheet = iio.imread(tmp_path / "pics" / "motion.png")
-    assert sheet.shape[1] == 2 * 160 and sheet.shape[0] == 3 * (160 + 16)  # frame + 1 model, 3 rows
+    assert sheet.shape[1] == 3 * 160 and sheet.shape[0] == 3 * (160 + 16)  # frame + 2 models, 3 rows
+    for argv, message in ((["--checkpoint", "default,default"], "listed twice"),
+                          (["--rollout-speed", "0"], "--rollout-speed"),
+                          (["--gif", str(tmp_path / "p2"), "--gif-count", "0"], "--gif-count")):
+        with pytest.raises(ValueError, match=message):
+            main(["model-eval", "--tasks", str(tasks), "--json", str(out), *argv])
     with pytest.raises(SystemExit):
         main(["model-eval", "--tasks", str(tasks), "--data", str(tmp_path), "--json", str(out)])
     assert "not allowed with" in capsys.readouterr().err

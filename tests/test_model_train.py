@@ -17,7 +17,7 @@ from vfmpc.data import PushDataset
 from vfmpc.model import CDNA, CDNAConfig, CheckpointError, load_model, load_predictor
 from vfmpc.model.checkpoint import atomic_torch_save, read_checkpoint
 from vfmpc.model.metrics import score_rollout
-from vfmpc.model.train import TrainSettings, global_batch_indices, moved_pixels, train
+from vfmpc.model.train import TrainSettings, global_batch_indices, moved_pixels, train, weighted_image_loss
 
 from model_synthetic import write_shards
 
@@ -213,12 +213,14 @@ def test_bad_checkpoints_raise_clear_errors(tmp_path, train_set, val_set):
     assert load_predictor(tmp_path / "model.pt").config == CONFIG
 
 
-def test_ddp_two_processes_keep_identical_weights_equal_to_one_process(tmp_path, shards):
+@pytest.mark.parametrize("motion_weight", ["0", "5"])
+def test_ddp_two_processes_keep_identical_weights_equal_to_one_process(tmp_path, shards, motion_weight):
     """torchrun with 2 gloo processes × batch 2 against one process × batch 4: the same global
-    batches and (without scheduled-sampling randomness) the same averaged gradients."""
+    batches and (without scheduled-sampling randomness) the same averaged gradients, also with
+    the motion-weighted loss (whose normaliser is summed over the ranks)."""
     common = ["--data", str(shards), "--steps", "3", "--seq-len", str(SEQ), "--width", "0.25", "--ss-k", "inf",
               "--val-fraction", "0.25", "--val-every", "3", "--val-sequences", "4", "--checkpoint-every", "3",
-              "--no-progress"]
+              "--motion-weight", motion_weight, "--no-progress"]
     package_root = str(Path(vfmpc.__file__).resolve().parents[1])
     env = {**os.environ, "VFMPC_THREADS": "1", "PYTHONPATH": package_root + os.pathsep + os.environ.get("PYTHONPATH", "")}
     ddp_out, single_out = tmp_path / "ddp", tmp_path / "single"
@@ -264,3 +266,22 @@ def test_motion_weight_changes_the_fit_and_is_validated(tmp_path, train_set, val
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="motion_weight"):
             settings(motion_weight=bad)
+
+
+def test_weighted_image_loss_by_hand():
+    gen = torch.Generator().manual_seed(0)
+    images = torch.rand(2, 5, 3, 4, 4, generator=gen)
+    pred = torch.rand(2, 3, 3, 4, 4, generator=gen)
+    plain = torch.mean((pred - images[:, 2:]) ** 2)
+    assert torch.allclose(weighted_image_loss(pred, images, 0.0), plain)
+    # A still sequence except one moved pixel: that pixel's error counts 1 + W times.
+    still = torch.zeros(1, 4, 3, 2, 2)
+    still[0, 3, :, 0, 0] = 1.0
+    guess = torch.zeros(1, 2, 3, 2, 2)
+    guess[0, 0] = 0.5  # squared error 0.25 everywhere in predicted frame 0, none in frame 1 ...
+    guess[0, 1, :, 0, 0] = 1.0 - 0.2  # ... but the moved pixel, 0.04 per channel
+    w = 4.0
+    per_pixel = torch.tensor([0.25] * 4 + [0.04, 0, 0, 0])  # frame 0's pixels, then frame 1's
+    weights = torch.tensor([1.0] * 4 + [1 + w, 1, 1, 1])
+    expected = (per_pixel * weights).sum() * 3 / ((weights.sum()) * 3)
+    assert torch.allclose(weighted_image_loss(guess, still, w), expected)

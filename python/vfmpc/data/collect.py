@@ -74,7 +74,7 @@ class CollectConfig:
         d = asdict(self)
         d["num_objects"] = list(self.num_objects)
         d["speed"] = [float(v) for v in self.speed]
-        if self.speed == DEFAULT_SPEED:
+        if tuple(d["speed"]) == DEFAULT_SPEED:
             del d["speed"]  # manifests written before the setting existed stay valid
         return d
 

@@ -183,9 +183,9 @@ def _signed_angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arctan2(cross, float(a @ b))))
 
 
-def _along_across(start: np.ndarray, goals: np.ndarray, final: np.ndarray) -> dict[str, float]:
-    """The final error split along the start-to-goal direction (+: past the goal) and across
-    it (signed, px), averaged over the designated pixels: overshoot or a sideways slide."""
+def _along_across(start: np.ndarray, goals: np.ndarray, final: np.ndarray) -> dict[str, list[float]]:
+    """Per designated pixel, the final error split along the start-to-goal direction (+: past
+    the goal) and across it (signed, px): overshoot or a sideways slide."""
     along, across = [], []
     for s, g, f in zip(start, goals, final):
         length = float(np.linalg.norm(g - s))
@@ -197,7 +197,7 @@ def _along_across(start: np.ndarray, goals: np.ndarray, final: np.ndarray) -> di
         across.append(float(e[1] * u[0] - e[0] * u[1]))
     if not along:
         return {}
-    return {"final_along": float(np.mean(along)), "final_across": float(np.mean(across))}
+    return {"final_along": along, "final_across": across}
 
 
 @dataclass

@@ -91,8 +91,14 @@ def _predicted_maps(predictor: Any, window: MotionWindow) -> np.ndarray:
     from vfmpc import propagate_cdna
 
     pred = predictor.predict_flows(window.images, window.states, window.actions[None])
+    if getattr(pred, "kernels", None) is None:
+        raise ValueError("checkpoint: pixel-motion scores push pixels through CDNA kernels; "
+                         "this model predicts no kernels (a DNA model?)")
+    size = pred.masks.shape[-1]
+    # As VisualMPC does: a point the simulator projects just off the image is scored at its edge.
+    start = np.clip(np.asarray(window.start, np.float64), 0.0, size - 1.0)
     return np.asarray(propagate_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
-                                     np.asarray(window.start, np.float64)))[0]
+                                     start))[0]
 
 
 def _expected_positions(predictor: Any, window: MotionWindow) -> np.ndarray:
@@ -120,37 +126,39 @@ def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: fl
             rows.append((length, float(pred_move @ along), float(np.linalg.norm(err)), abs(float(err @ across))))
     table = np.asarray(rows)
 
-    def summary(select: np.ndarray) -> dict[str, float]:
+    def summary(select: np.ndarray) -> dict[str, Any]:
         part = table[select]
         if len(part) == 0:
-            return {"windows": 0}
+            return {"points": 0}
         true_total = part[:, 0].sum()
         return {
-            "windows": int(len(part)),
+            "points": int(len(part)),  # (window, designated pixel) pairs
             "true_motion": float(part[:, 0].mean()),
             "error": float(part[:, 2].mean()),
             "stay": float(part[:, 0].mean()),  # predicting no motion errs by the motion itself
-            "motion_ratio": float(part[:, 1].sum() / true_total) if true_total > 0 else float("nan"),
+            "motion_ratio": float(part[:, 1].sum() / true_total) if true_total > 0 else None,  # JSON null
             "lateral": float(part[:, 3].mean()),
         }
 
     return {"moving": summary(table[:, 0] >= min_motion), "all": summary(np.ones(len(table), bool)),
-            "min_motion_px": float(min_motion), "horizon": int(windows[0].actions.shape[0])}
+            "windows": len(windows), "min_motion_px": float(min_motion),
+            "horizon": int(windows[0].actions.shape[0])}
 
 
 def format_motion_table(results: dict[str, dict[str, Any]]) -> str:
     """One row per checkpoint: the moving windows' scores, then all windows' error."""
-    head = f"{'checkpoint':<40} {'windows':>7} {'true px':>8} {'error':>6} {'stay':>6} {'ratio':>6} {'lateral':>8} {'all: error':>10} {'stay':>6}"
+    head = f"{'checkpoint':<40} {'points':>7} {'true px':>8} {'error':>6} {'stay':>6} {'ratio':>6} {'lateral':>8} {'all: error':>10} {'stay':>6}"
     lines = [head, "-" * len(head)]
     for name, r in results.items():
         m, a = r["moving"], r["all"]
-        if m.get("windows", 0) == 0:
+        if m.get("points", 0) == 0:
             lines.append(f"{name:<40} {0:>7}")
             continue
-        lines.append(f"{name[-40:]:<40} {m['windows']:>7} {m['true_motion']:>8.2f} {m['error']:>6.2f} {m['stay']:>6.2f} "
+        lines.append(f"{name[-40:]:<40} {m['points']:>7} {m['true_motion']:>8.2f} {m['error']:>6.2f} {m['stay']:>6.2f} "
                      f"{m['motion_ratio']:>6.2f} {m['lateral']:>8.2f} {a['error']:>10.2f} {a['stay']:>6.2f}")
     first = next(iter(results.values()))
-    lines.append(f"H = {first['horizon']} steps; moving: true motion >= {first['min_motion_px']:g} px; "
+    lines.append(f"{first['windows']} windows of H = {first['horizon']} steps; points: (window, designated "
+                 f"pixel) pairs whose true motion is >= {first['min_motion_px']:g} px; "
                  "ratio: predicted motion along the true one / true motion")
     return "\n".join(lines)
 
@@ -164,6 +172,8 @@ def motion_sheet(predictors: dict[str, Any], windows: Sequence[MotionWindow], co
 
     if not windows:
         raise ValueError("windows: nothing to draw")
+    if not isinstance(count, (int, np.integer)) or count < 1:
+        raise ValueError(f"count: expected a positive int, got {count!r}")
     order = sorted(windows, key=lambda w: -float(np.linalg.norm(w.end - w.start, axis=1).mean()))[:count]
     tiles, labels = [], []
     for w in order:

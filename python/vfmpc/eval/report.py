@@ -65,8 +65,10 @@ def summarize(
             "truncated": int(sum(bool(r.get("truncated")) for r in records)),
         }
         if records and all("final_along" in r for r in records):
-            entry["final_error_along"] = _stats([abs(r["final_along"]) for r in records])
-            entry["final_error_across"] = _stats([abs(r["final_across"]) for r in records])
+            # Per episode the mean |error| over its pixels: on two-pixel tasks signed errors
+            # of the two ends would cancel.
+            entry["final_error_along"] = _stats([float(np.mean(np.abs(r["final_along"]))) for r in records])
+            entry["final_error_across"] = _stats([float(np.mean(np.abs(r["final_across"]))) for r in records])
         rotation = [r for r in records if "angle_error_final_deg" in r]
         if rotation:
             entry["angle_error_final_deg"] = _stats([r["angle_error_final_deg"] for r in rotation])

@@ -1,5 +1,7 @@
 """``vfmpc model-eval``: PSNR and SSIM of open-loop H-step predictions against the ground truth,
-next to the copy-last-frame baseline, on the episodes of a data directory.
+next to the copy-last-frame baseline, on the episodes of a data directory (``--data``); or,
+with ``--tasks``, where the model sends the designated pixels along scripted pushes
+(``vfmpc.eval.motion``).
 
 Each sequence gives the model its first two frames and states and all of its actions; from
 then on the model only sees its own predictions. PSNR@H (SSIM@H) is the mean over predicted
@@ -170,6 +172,12 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
     checkpoints = [c.strip() for c in str(args.checkpoint).split(",") if c.strip()]
     if not checkpoints:
         raise ValueError("--checkpoint: expected at least one checkpoint")
+    if len(set(checkpoints)) != len(checkpoints):
+        raise ValueError(f"--checkpoint: a checkpoint is listed twice ({args.checkpoint})")
+    if not (np.isfinite(args.rollout_speed) and 0.0 < args.rollout_speed <= 1.0):
+        raise ValueError(f"--rollout-speed: expected a share in (0, 1], got {args.rollout_speed!r}")
+    if args.gif and args.gif_count < 1:
+        raise ValueError(f"--gif-count: expected a positive number, got {args.gif_count}")
     predictors = {c: load_predictor(c, device=args.device) for c in checkpoints}
     suite = load_tasks(args.tasks)
     windows = record_rollouts(suite, horizon=horizon, speed=args.rollout_speed)

@@ -178,6 +178,20 @@ def moved_pixels(images: torch.Tensor) -> torch.Tensor:
     return (change > MOVED_THRESHOLD).to(images.dtype)
 
 
+def weighted_image_loss(pred_images: torch.Tensor, images: torch.Tensor, motion_weight: float,
+                        world: int = 1) -> torch.Tensor:
+    """The image MSE with each pixel weighted by ``1 + motion_weight * moved`` (``moved_pixels``),
+    normalised by the total weight. Under DDP (``world`` > 1) the normaliser is summed over
+    all ranks, so that the averaged gradients equal one process's on the whole batch."""
+    squared = (pred_images - images[:, CONTEXT_FRAMES:]) ** 2
+    weight = 1.0 + motion_weight * moved_pixels(images)
+    total = torch.sum(weight).detach() * squared.shape[2]
+    if world > 1:
+        dist.all_reduce(total)
+        return world * torch.sum(squared * weight) / total
+    return torch.sum(squared * weight) / total
+
+
 def infer_model_dims(dataset: Dataset) -> tuple[int, int, int]:
     """(image_size, action_dim, state_dim) from the first sequence of a dataset."""
     if len(dataset) == 0:  # type: ignore[arg-type]
@@ -422,13 +436,11 @@ def train(
             outputs = net(images, states, actions, chooser)
             pred_images = torch.stack([o.image for o in outputs], dim=1)
             pred_states = torch.stack([o.state for o in outputs], dim=1)
-            squared = (pred_images - images[:, CONTEXT_FRAMES:]) ** 2
-            image_loss = torch.mean(squared)
+            image_loss = torch.mean((pred_images - images[:, CONTEXT_FRAMES:]) ** 2)
             state_loss = torch.mean((pred_states - states[:, CONTEXT_FRAMES:]) ** 2)
             fit_loss = image_loss
             if settings.motion_weight > 0:
-                weight = 1.0 + settings.motion_weight * moved_pixels(images)
-                fit_loss = torch.sum(squared * weight) / (torch.sum(weight) * squared.shape[2])
+                fit_loss = weighted_image_loss(pred_images, images, settings.motion_weight, ranks.world)
             loss = fit_loss + settings.state_loss_weight * state_loss
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at step {step}")
