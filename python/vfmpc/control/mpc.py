@@ -40,9 +40,9 @@ class VisualMPC(CEMController):
         and right of each designated pixel, each against its goal shifted by the same offset,
         and averages the five (each designated pixel keeps its total weight). Points this close
         are taken to move with the designated pixel on its object, and the mean over a small
-        patch is less exposed to one pixel's prediction error; 0 scores the designated pixels alone (the paper). The
-        default 2 px was chosen on the ``tune`` suite (final/initial 0.38 -> 0.31, 3 repeats;
-        on the held-out ``default`` suite 0.27 either way).
+        patch is less exposed to one pixel's prediction error; 0 scores the designated pixels
+        alone (the paper). The default 2 px was chosen on the ``tune`` suite (final/initial
+        0.38 -> 0.31, 3 repeats; on the held-out ``default`` suite 0.27 either way).
     schedule: ``CEMSchedule`` (the paper's J, M, K, H; actions bounded to half the range);
         keyword arguments named like its fields (``horizon``, ``first_iterations``,
         ``first_samples``, ``elites``, ``replan_iterations``, ``replan_samples``,

@@ -28,7 +28,7 @@ import numpy as np
 
 from vfmpc.control.controller import CEMSchedule, Controller, PlanRecord
 from vfmpc.control.tracking import FlowTracker, ground_truth_pixels, make_tracker
-from vfmpc.eval.tasks import Task, TaskSuite, load_tasks
+from vfmpc.eval.tasks import BUILTIN_SUITES, Task, TaskSuite, load_tasks
 
 __all__ = [
     "METHODS",
@@ -434,7 +434,7 @@ def write_json_atomic(path: str | Path, data: Any) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", default="default", help="task file, or a built-in suite: default, rotate, tune")
+    parser.add_argument("--tasks", default="default", help=f"task file, or a built-in suite: {', '.join(BUILTIN_SUITES)}")
     parser.add_argument(
         "--methods",
         default=",".join(METHODS),

@@ -33,8 +33,7 @@ from vfmpc.eval.tasks import TASKS_DIR, parse_tasks
 IMAGE_SIZE = 64
 STEPS = 15
 SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017}
-# Suites built like "default" (pushes); "tune" is drawn the same way from another seed, so that
-# controller settings are chosen on it and "default" stays a held-out test.
+# Suites built by _push_task (the others by _rotate_task).
 PUSH_SUITES = ("default", "tune")
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 

@@ -46,9 +46,8 @@ class MotionWindow:
 def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int | None = None,
                     env: Any = None, speed: float = 1.0) -> list[MotionWindow]:
     """Scripted pushes on every task (servo, simulator pixel track); the scored windows.
-    ``speed`` scales the servo's actions (0.5: the planner's default half-range bound)."""
-    from vfmpc.control import Servo
-    from vfmpc.control.tracking import ground_truth_pixels, make_tracker
+    ``speed`` scales the servo's actions (0.5: the planner's default half-range bound). An env
+    that is not given is made here and closed afterwards."""
     from vfmpc.sim import PushEnv
 
     if not isinstance(horizon, (int, np.integer)) or horizon < 1:
@@ -56,33 +55,45 @@ def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int
     if not (np.isfinite(speed) and 0.0 < speed <= 1.0):
         raise ValueError(f"speed: expected a share in (0, 1], got {speed!r}")
     size = suite.image_size
-    env = env or PushEnv(image_size=size)
-    windows: list[MotionWindow] = []
-    for task in suite.tasks:
-        obs, _ = env.reset(seed=task.seed, options={"scene": task.scene()})
-        start, goals = task.resolve(env, size)
-        policy = Servo()
-        policy.reset(env, obs, start, goals, make_tracker("oracle", size, task.designated))
-        images = [np.asarray(obs["image"]).copy()]
-        states = [np.asarray(obs["state"], np.float32).copy()]
-        truth = [start.copy()]
-        actions: list[np.ndarray] = []
-        for _ in range(steps or task.steps):
-            action = np.asarray(policy.act(env, obs), np.float32) * np.float32(speed)
-            obs, _, terminated, truncated, _ = env.step(action)
-            actions.append(np.asarray(action, np.float32))
-            images.append(np.asarray(obs["image"]).copy())
-            states.append(np.asarray(obs["state"], np.float32).copy())
-            truth.append(ground_truth_pixels(env, task.designated, size))
-            if terminated or truncated:
-                break
-        policy.close()
-        # Step k has frames k-1, k as context (frame 0 repeated at k = 0, as VisualMPC does).
-        for k in range(0, len(actions) - horizon + 1):
-            ctx = [images[max(k - 1, 0)], images[k]]
-            st = [states[max(k - 1, 0)], states[k]]
-            windows.append(MotionWindow(task.name, k, np.stack(ctx), np.stack(st),
-                                        np.stack(actions[k:k + horizon]), truth[k], truth[k + horizon]))
+    own_env = env is None
+    env = PushEnv(image_size=size) if own_env else env
+    try:
+        return [w for task in suite.tasks for w in _task_windows(env, task, size, horizon, steps, speed)]
+    finally:
+        if own_env:
+            env.close()
+
+
+def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | None,
+                  speed: float) -> list[MotionWindow]:
+    from vfmpc.control import Servo
+    from vfmpc.control.tracking import ground_truth_pixels, make_tracker
+
+    obs, _ = env.reset(seed=task.seed, options={"scene": task.scene()})
+    start, goals = task.resolve(env, size)
+    policy = Servo()
+    policy.reset(env, obs, start, goals, make_tracker("oracle", size, task.designated))
+    images = [np.asarray(obs["image"]).copy()]
+    states = [np.asarray(obs["state"], np.float32).copy()]
+    truth = [start.copy()]
+    actions: list[np.ndarray] = []
+    for _ in range(steps or task.steps):
+        action = np.asarray(policy.act(env, obs), np.float32) * np.float32(speed)
+        obs, _, terminated, truncated, _ = env.step(action)
+        actions.append(action)
+        images.append(np.asarray(obs["image"]).copy())
+        states.append(np.asarray(obs["state"], np.float32).copy())
+        truth.append(ground_truth_pixels(env, task.designated, size))
+        if terminated or truncated:
+            break
+    policy.close()
+    # Step k has frames k-1, k as context (frame 0 repeated at k = 0, as VisualMPC does).
+    windows = []
+    for k in range(0, len(actions) - horizon + 1):
+        ctx = [images[max(k - 1, 0)], images[k]]
+        st = [states[max(k - 1, 0)], states[k]]
+        windows.append(MotionWindow(task.name, k, np.stack(ctx), np.stack(st),
+                                    np.stack(actions[k:k + horizon]), truth[k], truth[k + horizon]))
     return windows
 
 

@@ -178,8 +178,8 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
         raise ValueError(f"--rollout-speed: expected a share in (0, 1], got {args.rollout_speed!r}")
     if args.gif and args.gif_count < 1:
         raise ValueError(f"--gif-count: expected a positive number, got {args.gif_count}")
-    predictors = {c: load_predictor(c, device=args.device) for c in checkpoints}
     suite = load_tasks(args.tasks)
+    predictors = {c: load_predictor(c, device=args.device) for c in checkpoints}
     windows = record_rollouts(suite, horizon=horizon, speed=args.rollout_speed)
     results = {c: score_motion(p, windows) for c, p in predictors.items()}
     print(format_motion_table(results))
