@@ -457,6 +457,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--report", nargs="+", default=None, metavar="JSON",
         help="run nothing: print one table from results JSONs of the same suite (and write it with --json)",
     )
+    parser.add_argument(
+        "--compare", nargs=2, default=None, metavar=("A", "B"),
+        help="run nothing: compare final distances of results JSON B against A task by task, with "
+             "bootstrap 95%% intervals (and write them with --json)",
+    )
+    parser.add_argument(
+        "--compare-methods", default=None, metavar="LABEL[,LABEL]",
+        help="with --compare: the method label to compare (one for both files, or A's,B's); "
+             "default: every label the two files share",
+    )
+    parser.add_argument("--resamples", type=int, default=10_000, help="with --compare: bootstrap resamples")
 
 
 def _report_only(args: argparse.Namespace) -> int:
@@ -479,11 +490,51 @@ def _report_only(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_results(path: str, flag: str) -> dict:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{flag}: cannot read {path}: {exc}") from None
+
+
+def _compare_only(args: argparse.Namespace) -> int:
+    from vfmpc.eval.compare import compare_methods, format_comparison
+
+    path_a, path_b = args.compare
+    try:
+        a, b = _read_results(path_a, "compare"), _read_results(path_b, "compare")
+        if args.compare_methods is None:
+            shared = [m for m in a.get("methods", {}) if m in b.get("methods", {})]
+            if not shared:
+                raise ValueError(f"compare: {path_a} and {path_b} share no method label; "
+                                 "name them with --compare-methods A_LABEL,B_LABEL")
+            pairs = [(m, m) for m in shared]
+        else:
+            labels = [m.strip() for m in args.compare_methods.split(",")]
+            if len(labels) not in (1, 2) or not all(labels):
+                raise ValueError(f"compare-methods: expected LABEL or A_LABEL,B_LABEL, got {args.compare_methods!r}")
+            pairs = [(labels[0], labels[-1])]
+        results = [compare_methods(a, b, la, lb, a_name=path_a, b_name=path_b, resamples=args.resamples,
+                                   seed=args.seed) for la, lb in pairs]
+    except ValueError as exc:
+        print(f"vfmpc eval: error: {exc}", file=sys.stderr)
+        return 2
+    print("\n\n".join(format_comparison(r) for r in results))
+    if args.json:
+        write_json_atomic(args.json, {"comparisons": results})
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from vfmpc.eval.report import format_report, summarize
 
+    if args.report and args.compare:
+        print("vfmpc eval: error: --report and --compare cannot be combined", file=sys.stderr)
+        return 2
     if args.report:
         return _report_only(args)
+    if args.compare:
+        return _compare_only(args)
     try:
         suite = load_tasks(args.tasks)
         methods = parse_methods(args.methods)
