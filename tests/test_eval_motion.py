@@ -131,3 +131,83 @@ def test_model_eval_tasks_scores_several_checkpoints_on_the_same_rollouts(tmp_pa
     with pytest.raises(SystemExit):
         main(["model-eval", "--tasks", str(tasks), "--data", str(tmp_path), "--json", str(out)])
     assert "not allowed with" in capsys.readouterr().err
+
+
+# --- choosing among actions (score_ranking, --rank-actions) ---------------------------------
+
+def graded_window(start, goal, physics_sign: float = 1.0, n: int = 3) -> MotionWindow:
+    """A window whose action grid's true outcomes follow ShiftPredictor's motion times
+    ``physics_sign`` (-1: the world moves the other way from what the model predicts)."""
+    from vfmpc.eval.motion import action_grid_sequences
+
+    w = window(start, [0.0, 0.0], np.zeros((H, 2)))
+    w.choices = action_grid_sequences(n, H)
+    w.goals = np.array([goal], np.float64)
+    w.choice_ends = w.start[None] + physics_sign * GAIN * w.choices.sum(axis=1)[:, None, :]
+    return w
+
+
+def test_a_model_that_is_right_chooses_the_best_action():
+    from vfmpc.eval.motion import score_ranking
+
+    step = GAIN * 0.5 * H  # the grid's corner actions move 2.25 px per axis
+    w = graded_window([12.0, 12.0], [12.0 + step, 12.0 - step])
+    true = np.linalg.norm(w.choice_ends[:, 0] - w.goals[0], axis=1)
+    for cost in ("logprob", "distance"):
+        result = score_ranking(ShiftPredictor(), [w], cost=cost)
+        assert result["decisive"] == 1 and result["windows"] == 1 and result["choices"] == 9
+        assert result["regret"] == pytest.approx(0.0, abs=1e-9)
+        assert result["random_regret"] == pytest.approx(true.mean() - true.min())
+        assert result["spearman"] > 0.5
+    backwards = score_ranking(ShiftPredictor(), [graded_window([12.0, 12.0], [12.0 + step, 12.0 - step], -1.0)],
+                              cost="distance")
+    assert backwards["regret"] == pytest.approx(true.max() - true.min())  # picks the worst
+    assert backwards["spearman"] < -0.5
+
+
+def test_a_model_that_predicts_nothing_has_no_ranking_and_flat_windows_are_left_out():
+    from vfmpc.eval.motion import score_ranking
+
+    frozen = score_ranking(FrozenPredictor(), [graded_window([12.0, 12.0], [14.0, 10.0])], cost="distance")
+    assert frozen["spearman"] == 0.0  # every score ties
+    flat = graded_window([12.0, 12.0], [14.0, 10.0])
+    flat.choice_ends[:] = flat.start[None]  # nothing the planner does moves the pixel
+    result = score_ranking(ShiftPredictor(), [flat])
+    assert result["decisive"] == 0 and "regret" not in result
+    with pytest.raises(ValueError, match="action grid"):
+        score_ranking(ShiftPredictor(), WINDOWS)
+
+
+def test_rollouts_with_an_action_grid_restore_the_simulator(short_suite):
+    from vfmpc.eval.motion import action_grid_sequences
+
+    plain = record_rollouts(short_suite, horizon=2)
+    graded = record_rollouts(short_suite, horizon=2, action_grid=3)
+    for a, b in zip(plain, graded):  # the grid's rollouts leave the scripted push unchanged
+        np.testing.assert_array_equal(a.images, b.images)
+        np.testing.assert_allclose(a.end, b.end)
+    w = graded[0]
+    assert w.choices.shape == (9, 2, 2) and w.choice_ends.shape == (9, 1, 2) and w.goals.shape == (1, 2)
+    np.testing.assert_allclose(w.choice_ends[4], w.start, atol=0.02)  # the grid's centre holds still (the object settles by ~0.003 px)
+    assert np.abs(w.choices).max() == pytest.approx(0.5)  # the planner's default action box
+    assert np.ptp(np.linalg.norm(np.concatenate([g.choice_ends[:, 0] for g in graded]) - w.goals[0], axis=1)) > 0.1
+    for bad in (1, True, 2.5):
+        with pytest.raises(ValueError, match="action_grid"):
+            action_grid_sequences(bad, 2)
+
+
+def test_model_eval_rank_actions_reports_regret(tmp_path, short_suite, capsys):
+    from vfmpc.cli import main
+
+    tasks = tmp_path / "short.json"
+    tasks.write_text(json.dumps(short_suite.to_dict()))
+    out = tmp_path / "rank.json"
+    assert main(["model-eval", "--tasks", str(tasks), "--horizons", "2", "--rank-actions", "3",
+                 "--rollout-speed", "0.5", "--json", str(out)]) == 0
+    assert "regret px" in capsys.readouterr().out
+    ranking = json.loads(out.read_text())["checkpoints"]["default"]["ranking"]
+    assert ranking["choices"] == 9 and ranking["windows"] == 4 and ranking["neighbourhood"] == 2.0
+    if ranking["decisive"]:
+        assert 0.0 <= ranking["regret"] and -1.0 <= ranking["spearman"] <= 1.0
+    with pytest.raises(ValueError, match="--rank-actions"):
+        main(["model-eval", "--tasks", str(tasks), "--rank-actions", "1", "--json", str(out)])

@@ -19,7 +19,23 @@ import numpy as np
 
 from vfmpc.control.controller import CEMController, CEMSchedule, PlanRecord, _Best
 
-__all__ = ["VisualMPC"]
+__all__ = ["VisualMPC", "neighbourhood_points"]
+
+
+def neighbourhood_points(pixels: np.ndarray, goals: np.ndarray, radius: float, image_size: int,
+                         pixel_weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The points VisualMPC scores: each designated pixel and, for ``radius`` > 0, the four
+    points ``radius`` px above, below, left and right of it, each against its goal shifted
+    alike (5 per pixel, each weighing a fifth of the pixel's weight), clipped to the image."""
+    pixels, goals = np.asarray(pixels, np.float64), np.asarray(goals, np.float64)
+    if radius <= 0:
+        return pixels, goals, pixel_weights
+    offsets = np.array([[0.0, 0.0], [radius, 0.0], [-radius, 0.0], [0.0, radius], [0.0, -radius]])
+    n = len(offsets)
+    points = np.clip((pixels[:, None] + offsets).reshape(-1, 2), 0.0, image_size - 1.0)
+    shifted = np.clip((goals[:, None] + offsets).reshape(-1, 2), 0.0, image_size - 1.0)
+    base = pixel_weights if pixel_weights is not None else np.ones(len(pixels))
+    return points, shifted, np.repeat(np.asarray(base, np.float64) / n, n)
 
 COSTS = ("logprob", "distance")
 
@@ -176,16 +192,8 @@ class VisualMPC(CEMController):
         return scores, extra
 
     def _scored_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """The points scored: each designated pixel, and its neighbourhood (5 per pixel)."""
-        r = self.neighbourhood
-        if r <= 0:
-            return self.pixels, self.goals, self.pixel_weights
-        offsets = np.array([[0.0, 0.0], [r, 0.0], [-r, 0.0], [0.0, r], [0.0, -r]])
-        n = len(offsets)
-        pixels = np.clip((self.pixels[:, None] + offsets).reshape(-1, 2), 0.0, self.image_size - 1.0)
-        goals = np.clip((self.goals[:, None] + offsets).reshape(-1, 2), 0.0, self.image_size - 1.0)
-        base = self.pixel_weights if self.pixel_weights is not None else np.ones(len(self.pixels))
-        return pixels, goals, np.repeat(base / n, n)
+        return neighbourhood_points(self.pixels, self.goals, self.neighbourhood, self.image_size,
+                                    self.pixel_weights)
 
     def _record(self, best: _Best) -> PlanRecord:
         record = PlanRecord(self.t, best.actions, best.score, self.pixels.copy())

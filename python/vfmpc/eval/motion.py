@@ -15,6 +15,22 @@ simulator's projection ``horizon`` steps later:
   0 is "nothing moves"), and ``lateral``: the mean error across it;
 - over the windows where the pixel truly moved at least ``min_motion`` px (``moving``) and
   over all windows (``all``).
+
+With ``action_grid = n`` (``vfmpc model-eval --rank-actions n``) every window also holds the
+outcome the planner has to choose among: ``n × n`` tied action sequences spread over the
+planner's default action box, each rolled out in a clone of the simulator at that step, with
+the designated pixels' true end positions. :func:`score_ranking` then scores those sequences
+the way ``VisualMPC`` does (``score_cdna`` with its cost and pixel neighbourhood) and asks how
+good the model's choice is, over the *decisive* windows (where the choices' true final goal
+distances span at least ``min_spread`` px):
+
+- ``regret``: true goal distance of the model's best-scored sequence minus the best one's
+  (px; 0 is a perfect choice), next to ``random_regret``, the mean over the grid (a model
+  that knows nothing);
+- ``spearman``: rank correlation between the model's scores and the true outcomes (1: the
+  model orders every choice rightly).
+
+This is the decision the planner makes at every step, measured without closed-loop noise.
 """
 from __future__ import annotations
 
@@ -24,48 +40,90 @@ import numpy as np
 
 from vfmpc.eval.tasks import TaskSuite
 
-__all__ = ["MotionWindow", "record_rollouts", "score_motion", "format_motion_table", "motion_sheet"]
+__all__ = ["MotionWindow", "record_rollouts", "score_motion", "format_motion_table", "motion_sheet",
+           "action_grid_sequences", "score_ranking", "format_ranking_table"]
 
 DEFAULT_HORIZON = 3
 MIN_MOTION_PX = 0.5
+MIN_SPREAD_PX = 0.5
 
 
 class MotionWindow:
     """One scored window: two context frames and states, ``horizon`` actions, the designated
-    pixels at the last context frame and ``horizon`` steps later (ground truth)."""
+    pixels at the last context frame and ``horizon`` steps later (ground truth). With an
+    action grid: the goals, the grid's sequences ``choices`` [G, H, A] and the designated
+    pixels' true positions after each, ``choice_ends`` [G, P, 2]."""
 
-    __slots__ = ("task", "step", "images", "states", "actions", "start", "end")
+    __slots__ = ("task", "step", "images", "states", "actions", "start", "end", "goals", "choices", "choice_ends")
 
     def __init__(self, task: str, step: int, images: np.ndarray, states: np.ndarray, actions: np.ndarray,
-                 start: np.ndarray, end: np.ndarray) -> None:
+                 start: np.ndarray, end: np.ndarray, goals: np.ndarray | None = None,
+                 choices: np.ndarray | None = None, choice_ends: np.ndarray | None = None) -> None:
         self.task, self.step = task, step
         self.images, self.states, self.actions = images, states, actions
         self.start, self.end = start, end
+        self.goals, self.choices, self.choice_ends = goals, choices, choice_ends
+
+
+def action_grid_sequences(n: int, horizon: int, limit: float | None = None) -> np.ndarray:
+    """``n × n`` tied action sequences [n², horizon, 2] on an even grid over
+    [-limit, limit]² (default: the planner's default ``action_limit``)."""
+    from vfmpc.control import CEMSchedule
+
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+        raise ValueError(f"action_grid: expected an integer >= 2 (points per axis), got {n!r}")
+    limit = CEMSchedule().action_limit if limit is None else float(limit)
+    axis = np.linspace(-limit, limit, int(n), dtype=np.float32)
+    grid = np.stack(np.meshgrid(axis, axis, indexing="ij"), axis=-1).reshape(-1, 2)
+    return np.repeat(grid[:, None, :], horizon, axis=1)
 
 
 def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int | None = None,
-                    env: Any = None, speed: float = 1.0) -> list[MotionWindow]:
+                    env: Any = None, speed: float = 1.0, action_grid: int = 0) -> list[MotionWindow]:
     """Scripted pushes on every task (servo, simulator pixel track); the scored windows.
-    ``speed`` scales the servo's actions (0.5: the planner's default half-range bound). An env
-    that is not given is made here and closed afterwards."""
+    ``speed`` scales the servo's actions (0.5: the planner's default half-range bound).
+    ``action_grid`` > 0 also rolls out that many points per axis of tied action sequences
+    from every window's state (see the module docstring). An env that is not given is made
+    here and closed afterwards."""
     from vfmpc.sim import PushEnv
 
     if not isinstance(horizon, (int, np.integer)) or horizon < 1:
         raise ValueError(f"horizon: expected a positive int, got {horizon!r}")
     if not (np.isfinite(speed) and 0.0 < speed <= 1.0):
         raise ValueError(f"speed: expected a share in (0, 1], got {speed!r}")
+    grid = action_grid_sequences(action_grid, horizon) if action_grid else None
     size = suite.image_size
     own_env = env is None
     env = PushEnv(image_size=size) if own_env else env
     try:
-        return [w for task in suite.tasks for w in _task_windows(env, task, size, horizon, steps, speed)]
+        if grid is not None and env.action_space.shape != (2,):
+            raise ValueError(f"action_grid: ranks planar actions; this env's actions are {env.action_space.shape}")
+        return [w for task in suite.tasks for w in _task_windows(env, task, size, horizon, steps, speed, grid)]
     finally:
         if own_env:
             env.close()
 
 
+def _choice_ends(env: Any, task: Any, size: int, grid: np.ndarray) -> np.ndarray:
+    """The designated pixels' true positions after each sequence of ``grid``, every one
+    rolled out from the current simulator state (restored afterwards): [G, P, 2]."""
+    from vfmpc.control.tracking import ground_truth_pixels
+
+    saved = env.get_sim_state()
+    ends = []
+    try:
+        for sequence in grid:
+            env.set_sim_state(saved)
+            for action in sequence:
+                env.advance(action)
+            ends.append(ground_truth_pixels(env, task.designated, size))
+    finally:
+        env.set_sim_state(saved)
+    return np.stack(ends)
+
+
 def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | None,
-                  speed: float) -> list[MotionWindow]:
+                  speed: float, grid: np.ndarray | None = None) -> list[MotionWindow]:
     from vfmpc.control import Servo
     from vfmpc.control.tracking import ground_truth_pixels, make_tracker
 
@@ -77,7 +135,10 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
     states = [np.asarray(obs["state"], np.float32).copy()]
     truth = [start.copy()]
     actions: list[np.ndarray] = []
+    choice_ends: list[np.ndarray] = []
     for _ in range(steps or task.steps):
+        if grid is not None:
+            choice_ends.append(_choice_ends(env, task, size, grid))
         action = np.asarray(policy.act(env, obs), np.float32) * np.float32(speed)
         obs, _, terminated, truncated, _ = env.step(action)
         actions.append(action)
@@ -92,8 +153,9 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
     for k in range(0, len(actions) - horizon + 1):
         ctx = [images[max(k - 1, 0)], images[k]]
         st = [states[max(k - 1, 0)], states[k]]
+        extra = {} if grid is None else {"goals": goals, "choices": grid, "choice_ends": choice_ends[k]}
         windows.append(MotionWindow(task.name, k, np.stack(ctx), np.stack(st),
-                                    np.stack(actions[k:k + horizon]), truth[k], truth[k + horizon]))
+                                    np.stack(actions[k:k + horizon]), truth[k], truth[k + horizon], **extra))
     return windows
 
 
@@ -156,22 +218,102 @@ def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: fl
             "horizon": int(windows[0].actions.shape[0])}
 
 
-def format_motion_table(results: dict[str, dict[str, Any]]) -> str:
-    """One row per checkpoint: the moving windows' scores, then all windows' error."""
-    head = f"{'checkpoint':<40} {'points':>7} {'true px':>8} {'error':>6} {'stay':>6} {'ratio':>6} {'lateral':>8} {'all: error':>10} {'stay':>6}"
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 0..n-1 of ``x``, ties given their average rank (as Spearman's rho needs)."""
+    order = np.argsort(x, kind="stable")
+    ranks = np.empty(len(x), np.float64)
+    ranks[order] = np.arange(len(x))
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    return (np.bincount(inverse, weights=ranks) / counts)[inverse]
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    ra, rb = _average_ranks(a), _average_ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denom = np.sqrt((ra ** 2).sum() * (rb ** 2).sum())
+    return float((ra * rb).sum() / denom) if denom > 0 else 0.0
+
+
+def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "logprob",
+                  goal_sigma: float = 0.0, neighbourhood: float | None = None,
+                  min_spread: float = MIN_SPREAD_PX) -> dict[str, Any]:
+    """How well ``predictor`` chooses among each window's action grid when its sequences are
+    scored as ``VisualMPC`` scores them (default: its default cost and neighbourhood); see
+    the module docstring. Windows need ``record_rollouts(..., action_grid=n)``."""
+    import inspect
+
+    from vfmpc import score_cdna
+    from vfmpc.control import VisualMPC
+    from vfmpc.control.mpc import neighbourhood_points
+
+    if neighbourhood is None:
+        neighbourhood = inspect.signature(VisualMPC).parameters["neighbourhood"].default
+    graded = [w for w in windows if w.choices is not None]
+    if not graded:
+        raise ValueError("windows: none has an action grid (record_rollouts(..., action_grid=n))")
+    rows = []
+    for w in graded:
+        true = np.linalg.norm(w.choice_ends - w.goals[None], axis=2).mean(axis=1)  # [G]
+        if true.max() - true.min() < min_spread:
+            continue
+        pred = predictor.predict_flows(w.images, w.states, w.choices)
+        size = pred.masks.shape[-1]
+        start = np.clip(np.asarray(w.start, np.float64), 0.0, size - 1.0)
+        points, goals, weights = neighbourhood_points(start, w.goals, neighbourhood, size)
+        scores = np.asarray(score_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
+                                       points, goals, cost=cost, goal_sigma=goal_sigma, pixel_weights=weights))
+        best = true.min()
+        rows.append((true[int(np.argmax(scores))] - best, true.mean() - best, _spearman(scores, -true)))
+    out: dict[str, Any] = {"windows": len(graded), "decisive": len(rows), "choices": int(graded[0].choices.shape[0]),
+                           "min_spread_px": float(min_spread), "cost": cost, "goal_sigma": float(goal_sigma),
+                           "neighbourhood": float(neighbourhood)}
+    if rows:
+        table = np.asarray(rows)
+        out.update(regret=float(table[:, 0].mean()), random_regret=float(table[:, 1].mean()),
+                   spearman=float(table[:, 2].mean()))
+    return out
+
+
+def _checkpoint_table(results: dict[str, dict[str, Any]], head: str, row: Any, empty: Any, footer: str) -> str:
+    """One row per checkpoint (``row(r)``, or ``empty(r)`` where nothing was scored)."""
     lines = [head, "-" * len(head)]
     for name, r in results.items():
-        m, a = r["moving"], r["all"]
-        if m.get("points", 0) == 0:
-            lines.append(f"{name:<40} {0:>7}")
-            continue
-        lines.append(f"{name[-40:]:<40} {m['points']:>7} {m['true_motion']:>8.2f} {m['error']:>6.2f} {m['stay']:>6.2f} "
-                     f"{m['motion_ratio']:>6.2f} {m['lateral']:>8.2f} {a['error']:>10.2f} {a['stay']:>6.2f}")
-    first = next(iter(results.values()))
-    lines.append(f"{first['windows']} windows of H = {first['horizon']} steps; points: (window, designated "
-                 f"pixel) pairs whose true motion is >= {first['min_motion_px']:g} px; "
-                 "ratio: predicted motion along the true one / true motion")
+        label = f"{name[-40:]:<40}"
+        lines.append(f"{label} {row(r)}" if not empty(r) else f"{label} {0:>7}")
+    lines.append(footer)
     return "\n".join(lines)
+
+
+def format_ranking_table(results: dict[str, dict[str, Any]]) -> str:
+    """One row per checkpoint: the regret of its choices and their rank correlation."""
+    first = next(iter(results.values()))
+    return _checkpoint_table(
+        results,
+        f"{'checkpoint':<40} {'decisive':>8} {'regret px':>9} {'random':>7} {'spearman':>8}",
+        lambda r: f"{r['decisive']:>8} {r['regret']:>9.2f} {r['random_regret']:>7.2f} {r['spearman']:>8.2f}",
+        lambda r: not r.get("decisive"),
+        f"{first['choices']} tied action sequences per window, scored as VisualMPC does (cost "
+        f"{first['cost']}, neighbourhood {first['neighbourhood']:g} px); decisive: windows whose choices' true "
+        f"goal distances span >= {first['min_spread_px']:g} px (of {first['windows']}); regret: true goal distance "
+        "of the model's choice minus the best choice's (random: the grid's mean)",
+    )
+
+
+def format_motion_table(results: dict[str, dict[str, Any]]) -> str:
+    """One row per checkpoint: the moving windows' scores, then all windows' error."""
+    first = next(iter(results.values()))
+    return _checkpoint_table(
+        results,
+        f"{'checkpoint':<40} {'points':>7} {'true px':>8} {'error':>6} {'stay':>6} {'ratio':>6} {'lateral':>8} "
+        f"{'all: error':>10} {'stay':>6}",
+        lambda r: (f"{r['moving']['points']:>7} {r['moving']['true_motion']:>8.2f} {r['moving']['error']:>6.2f} "
+                   f"{r['moving']['stay']:>6.2f} {r['moving']['motion_ratio']:>6.2f} {r['moving']['lateral']:>8.2f} "
+                   f"{r['all']['error']:>10.2f} {r['all']['stay']:>6.2f}"),
+        lambda r: r["moving"].get("points", 0) == 0,
+        f"{first['windows']} windows of H = {first['horizon']} steps; points: (window, designated pixel) pairs "
+        f"whose true motion is >= {first['min_motion_px']:g} px; ratio: predicted motion along the true one / "
+        "true motion",
+    )
 
 
 def motion_sheet(predictors: dict[str, Any], windows: Sequence[MotionWindow], count: int = 6,

@@ -149,6 +149,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--horizons", default=",".join(map(str, DEFAULT_HORIZONS)), help="comma-separated (default 3,8); with --tasks the first (smallest) is the horizon")
     parser.add_argument("--rollout-speed", type=float, default=1.0,
                         help="with --tasks: scale of the scripted pushes' actions (0.5: the planner's bound)")
+    parser.add_argument("--rank-actions", type=int, default=0, metavar="N",
+                        help="with --tasks: also roll out N x N tied action sequences in the planner's box from "
+                             "every step and score how well each model chooses among them (regret, rank correlation)")
     parser.add_argument("--split", choices=("all", "train", "val"), default="all")
     parser.add_argument("--max-sequences", type=int, default=None)
     parser.add_argument("--batch", type=int, default=32)
@@ -165,7 +168,8 @@ def _write_json(path: str, result: dict[str, Any]) -> None:
 
 def _run_motion(args: argparse.Namespace, horizon: int) -> int:
     # The closed-loop side (simulator, servo) lives in vfmpc.eval; imported only here.
-    from vfmpc.eval.motion import format_motion_table, motion_sheet, record_rollouts, score_motion
+    from vfmpc.eval.motion import (format_motion_table, format_ranking_table, motion_sheet, record_rollouts,
+                                   score_motion, score_ranking)
     from vfmpc.eval.tasks import load_tasks
     from vfmpc.model.predictor import load_predictor
 
@@ -178,12 +182,20 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
         raise ValueError(f"--rollout-speed: expected a share in (0, 1], got {args.rollout_speed!r}")
     if args.gif and args.gif_count < 1:
         raise ValueError(f"--gif-count: expected a positive number, got {args.gif_count}")
+    if args.rank_actions != 0 and args.rank_actions < 2:
+        raise ValueError(f"--rank-actions: expected 0 (off) or at least 2 points per axis, got {args.rank_actions}")
     suite = load_tasks(args.tasks)
     predictors = {c: load_predictor(c, device=args.device) for c in checkpoints}
-    windows = record_rollouts(suite, horizon=horizon, speed=args.rollout_speed)
+    windows = record_rollouts(suite, horizon=horizon, speed=args.rollout_speed, action_grid=args.rank_actions)
     results = {c: score_motion(p, windows) for c, p in predictors.items()}
     print(format_motion_table(results))
-    _write_json(args.json, {"tasks": str(args.tasks), "rollout_speed": args.rollout_speed, "checkpoints": results})
+    if args.rank_actions:
+        for c, p in predictors.items():
+            results[c]["ranking"] = score_ranking(p, windows)
+        print()
+        print(format_ranking_table({c: r["ranking"] for c, r in results.items()}))
+    _write_json(args.json, {"tasks": str(args.tasks), "rollout_speed": args.rollout_speed,
+                            "rank_actions": args.rank_actions, "checkpoints": results})
     if args.gif:
         import imageio.v3 as iio
 
