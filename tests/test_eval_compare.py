@@ -110,3 +110,22 @@ def test_cli_compares_files_and_writes_json(tmp_path, capsys):
     assert "share no method label" in capsys.readouterr().err
     assert harness.run(cli("--compare", str(pa), str(pb), "--report", str(pa))) == 2
     assert "cannot be combined" in capsys.readouterr().err
+    assert harness.run(cli("--tasks", "default", "--resamples", "500")) == 2
+    assert "only apply with --compare" in capsys.readouterr().err
+    # files that are JSON but not results: errors name the file, no traceback
+    for content, message in (([1, 2], "not a results JSON"), ({"suite": "tune"}, "not a results JSON"),
+                             (results({"t0": [1.0]}) | {"methods": {"visual_mpc": {"per_task": [{"task": "t0", "final": None}]}}},
+                              r"per_task\[0\] has no task name or numeric 'final'")):
+        odd = tmp_path / "odd.json"
+        odd.write_text(json.dumps(content))
+        assert harness.run(cli("--compare", str(pa), str(odd))) == 2
+        err = capsys.readouterr().err
+        assert "odd.json" in err and __import__("re").search(message, err), err
+
+
+def test_single_episode_tasks_are_flagged():
+    a = results({"t0": [1.0, 1.4], "t1": [2.0, 2.6]})
+    b = results({"t0": [0.5], "t1": [1.5]}, label="servo")
+    out = compare_methods(a, b, "visual_mpc", "servo", resamples=500)
+    assert out["single_episode_tasks"] == {"a": 0, "b": 2}
+    assert "B has one episode in 2 of 2 tasks" in format_comparison(out)

@@ -168,8 +168,11 @@ def test_a_model_that_is_right_chooses_the_best_action():
 def test_a_model_that_predicts_nothing_has_no_ranking_and_flat_windows_are_left_out():
     from vfmpc.eval.motion import score_ranking
 
-    frozen = score_ranking(FrozenPredictor(), [graded_window([12.0, 12.0], [14.0, 10.0])], cost="distance")
-    assert frozen["spearman"] == 0.0  # every score ties
+    frozen_window = graded_window([12.0, 12.0], [14.0, 10.0])
+    for cost in ("logprob", "distance"):
+        frozen = score_ranking(FrozenPredictor(), [frozen_window], cost=cost)
+        assert frozen["spearman"] == 0.0 and frozen["all_tied"] == 1  # every score ties ...
+        assert frozen["regret"] == pytest.approx(frozen["random_regret"])  # ... so the pick is a coin toss
     flat = graded_window([12.0, 12.0], [14.0, 10.0])
     flat.choice_ends[:] = flat.start[None]  # nothing the planner does moves the pixel
     result = score_ranking(ShiftPredictor(), [flat])
@@ -183,6 +186,7 @@ def test_rollouts_with_an_action_grid_restore_the_simulator(short_suite):
 
     plain = record_rollouts(short_suite, horizon=2)
     graded = record_rollouts(short_suite, horizon=2, action_grid=3)
+    assert len(plain) == len(graded) == 4
     for a, b in zip(plain, graded):  # the grid's rollouts leave the scripted push unchanged
         np.testing.assert_array_equal(a.images, b.images)
         np.testing.assert_allclose(a.end, b.end)
@@ -207,7 +211,7 @@ def test_model_eval_rank_actions_reports_regret(tmp_path, short_suite, capsys):
     assert "regret px" in capsys.readouterr().out
     ranking = json.loads(out.read_text())["checkpoints"]["default"]["ranking"]
     assert ranking["choices"] == 9 and ranking["windows"] == 4 and ranking["neighbourhood"] == 2.0
-    if ranking["decisive"]:
-        assert 0.0 <= ranking["regret"] and -1.0 <= ranking["spearman"] <= 1.0
+    assert ranking["decisive"] > 0  # the servo's push: where the pusher goes matters
+    assert ranking["regret"] >= 0.0 and -1.0 <= ranking["spearman"] <= 1.0
     with pytest.raises(ValueError, match="--rank-actions"):
         main(["model-eval", "--tasks", str(tasks), "--rank-actions", "1", "--json", str(out)])

@@ -7,10 +7,15 @@ the mean over tasks of ``mean_B(task) - mean_A(task)``, which removes how hard e
 Two 95 % intervals come with it, from a seeded bootstrap:
 
 - ``ci95_repeats``: the suite held fixed, the episodes of each task resampled (with
-  replacement, separately for A and B): how much another run of the same suite could move
-  the figure;
-- ``ci95_tasks``: the tasks resampled too: how much it could move on other tasks drawn like
-  these. It is the wider one, and the one to quote when choosing a checkpoint or a setting.
+  replacement, separately for A and B): the uncertainty of the difference that comes from
+  the episodes' spread on these tasks;
+- ``ci95_tasks``: the tasks resampled too: the uncertainty for tasks drawn like these. It is
+  usually the wider one, and the one to quote when choosing a checkpoint or a setting.
+
+A side with one episode of a task contributes no spread there (``single_episode_tasks``
+counts them): right for a deterministic method such as ``servo``, an underestimate for a
+planner run with ``--repeats 1``. The means are over tasks (each task weighs the same); they
+equal ``--report``'s means over episodes when every task has the same number of episodes.
 """
 from __future__ import annotations
 
@@ -18,21 +23,33 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["compare_methods", "format_comparison"]
+__all__ = ["compare_methods", "format_comparison", "method_labels"]
+
+
+def method_labels(summary: Any, name: str) -> list[str]:
+    """The method labels of a results JSON; ValueError naming ``name`` if it is not one."""
+    methods = summary.get("methods") if isinstance(summary, Mapping) else None
+    if not isinstance(methods, Mapping):
+        raise ValueError(f"{name}: not a results JSON of vfmpc eval (no 'methods')")
+    return list(methods)
 
 
 def _per_task_finals(summary: Mapping[str, Any], label: str, name: str) -> dict[str, np.ndarray]:
-    methods = summary.get("methods")
-    if not isinstance(methods, Mapping):
-        raise ValueError(f"{name}: not a results JSON of vfmpc eval (no 'methods')")
-    if label not in methods:
-        raise ValueError(f"{name}: no method {label!r}; it has {', '.join(methods) or 'none'}")
+    labels = method_labels(summary, name)
+    if label not in labels:
+        raise ValueError(f"{name}: no method {label!r}; it has {', '.join(labels) or 'none'}")
     finals: dict[str, list[float]] = {}
-    for record in methods[label].get("per_task", []):
-        value = float(record["final"])
+    records = summary["methods"][label].get("per_task", []) if isinstance(summary["methods"][label], Mapping) else None
+    if not isinstance(records, list):
+        raise ValueError(f"{name}: {label}: 'per_task' is not a list of episodes")
+    for i, record in enumerate(records):
+        try:
+            task, value = str(record["task"]), float(record["final"])
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{name}: {label}: per_task[{i}] has no task name or numeric 'final'") from None
         if not np.isfinite(value):
-            raise ValueError(f"{name}: {label}: task {record['task']!r} has a non-finite final distance")
-        finals.setdefault(str(record["task"]), []).append(value)
+            raise ValueError(f"{name}: {label}: task {task!r} has a non-finite final distance")
+        finals.setdefault(task, []).append(value)
     if not finals:
         raise ValueError(f"{name}: {label}: no episodes")
     return {task: np.asarray(values, np.float64) for task, values in finals.items()}
@@ -53,10 +70,10 @@ def compare_methods(
     closer to the goals. Both must cover the same tasks of the same suite."""
     if isinstance(resamples, bool) or not isinstance(resamples, int) or resamples < 100:
         raise ValueError(f"resamples: expected an integer >= 100, got {resamples!r}")
-    if a.get("suite") != b.get("suite"):
-        raise ValueError(f"{b_name}: suite {b.get('suite')!r} differs from {a_name}'s {a.get('suite')!r}")
     fa = _per_task_finals(a, a_label, a_name)
     fb = _per_task_finals(b, b_label, b_name)
+    if a.get("suite") != b.get("suite"):
+        raise ValueError(f"{b_name}: suite {b.get('suite')!r} differs from {a_name}'s {a.get('suite')!r}")
     if set(fa) != set(fb):
         only_a, only_b = sorted(set(fa) - set(fb)), sorted(set(fb) - set(fa))
         raise ValueError(f"tasks differ: only in {a_name}: {only_a or 'none'}; only in {b_name}: {only_b or 'none'}")
@@ -92,6 +109,7 @@ def compare_methods(
             "resamples": resamples,
             "seed": seed,
         },
+        "single_episode_tasks": {"a": sum(len(fa[t]) == 1 for t in tasks), "b": sum(len(fb[t]) == 1 for t in tasks)},
     }
 
 
@@ -113,7 +131,12 @@ def format_comparison(result: Mapping[str, Any]) -> str:
     verdict = ("B is closer" if hi_t < 0 else "A is closer" if lo_t > 0
                else "no difference shown (the task interval contains 0)")
     lines.append(
-        f"B - A = {d['mean']:+.2f} px; 95% interval, episodes resampled: [{lo_r:+.2f}, {hi_r:+.2f}]; "
+        f"B - A = {d['mean']:+.2f} px (means over tasks); 95% interval, episodes resampled: [{lo_r:+.2f}, {hi_r:+.2f}]; "
         f"tasks resampled too: [{lo_t:+.2f}, {hi_t:+.2f}] ({d['resamples']} bootstrap resamples, seed {d['seed']}): {verdict}"
     )
+    single = result.get("single_episode_tasks", {})
+    for side in ("a", "b"):
+        if single.get(side):
+            lines.append(f"{side.upper()} has one episode in {single[side]} of {len(result['per_task'])} tasks: its "
+                         "run-to-run spread there is not in the intervals (right only for a deterministic method)")
     return "\n".join(lines)

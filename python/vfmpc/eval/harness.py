@@ -467,7 +467,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --compare: the method label to compare (one for both files, or A's,B's); "
              "default: every label the two files share",
     )
-    parser.add_argument("--resamples", type=int, default=10_000, help="with --compare: bootstrap resamples")
+    parser.add_argument("--resamples", type=int, default=None, help="with --compare: bootstrap resamples (default 10000)")
 
 
 def _report_only(args: argparse.Namespace) -> int:
@@ -491,10 +491,14 @@ def _report_only(args: argparse.Namespace) -> int:
 
 
 def _read_results(path: str, flag: str) -> dict:
+    from vfmpc.eval.compare import method_labels
+
     try:
-        return json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"{flag}: cannot read {path}: {exc}") from None
+    method_labels(data, path)  # a results JSON, or an error naming the file
+    return data
 
 
 def _compare_only(args: argparse.Namespace) -> int:
@@ -504,7 +508,7 @@ def _compare_only(args: argparse.Namespace) -> int:
     try:
         a, b = _read_results(path_a, "compare"), _read_results(path_b, "compare")
         if args.compare_methods is None:
-            shared = [m for m in a.get("methods", {}) if m in b.get("methods", {})]
+            shared = [m for m in a["methods"] if m in b["methods"]]
             if not shared:
                 raise ValueError(f"compare: {path_a} and {path_b} share no method label; "
                                  "name them with --compare-methods A_LABEL,B_LABEL")
@@ -514,8 +518,8 @@ def _compare_only(args: argparse.Namespace) -> int:
             if len(labels) not in (1, 2) or not all(labels):
                 raise ValueError(f"compare-methods: expected LABEL or A_LABEL,B_LABEL, got {args.compare_methods!r}")
             pairs = [(labels[0], labels[-1])]
-        results = [compare_methods(a, b, la, lb, a_name=path_a, b_name=path_b, resamples=args.resamples,
-                                   seed=args.seed) for la, lb in pairs]
+        bootstrap = {"seed": args.seed} if args.resamples is None else {"seed": args.seed, "resamples": args.resamples}
+        results = [compare_methods(a, b, la, lb, a_name=path_a, b_name=path_b, **bootstrap) for la, lb in pairs]
     except ValueError as exc:
         print(f"vfmpc eval: error: {exc}", file=sys.stderr)
         return 2
@@ -530,6 +534,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.report and args.compare:
         print("vfmpc eval: error: --report and --compare cannot be combined", file=sys.stderr)
+        return 2
+    if not args.compare and (args.compare_methods is not None or args.resamples is not None):
+        print("vfmpc eval: error: --compare-methods and --resamples only apply with --compare", file=sys.stderr)
         return 2
     if args.report:
         return _report_only(args)

@@ -25,12 +25,15 @@ good the model's choice is, over the *decisive* windows (where the choices' true
 distances span at least ``min_spread`` px):
 
 - ``regret``: true goal distance of the model's best-scored sequence minus the best one's
-  (px; 0 is a perfect choice), next to ``random_regret``, the mean over the grid (a model
-  that knows nothing);
+  (px; 0 is a perfect choice; equal best scores count as a random pick among them), next to
+  ``random_regret``, the mean over the grid (a model that knows nothing); ``all_tied`` counts
+  the decisive windows where every sequence scored the same;
 - ``spearman``: rank correlation between the model's scores and the true outcomes (1: the
   model orders every choice rightly).
 
-This is the decision the planner makes at every step, measured without closed-loop noise.
+This is the decision the planner makes at every step, measured without closed-loop noise. The
+sequences are ``horizon`` steps long (``model-eval``: the first of ``--horizons``; the planner's
+default is 3).
 """
 from __future__ import annotations
 
@@ -136,8 +139,9 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
     truth = [start.copy()]
     actions: list[np.ndarray] = []
     choice_ends: list[np.ndarray] = []
-    for _ in range(steps or task.steps):
-        if grid is not None:
+    total = steps or task.steps
+    for k in range(total):
+        if grid is not None and k <= total - horizon:  # later steps start no window
             choice_ends.append(_choice_ends(env, task, size, grid))
         action = np.asarray(policy.act(env, obs), np.float32) * np.float32(speed)
         obs, _, terminated, truncated, _ = env.step(action)
@@ -252,6 +256,7 @@ def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "
     if not graded:
         raise ValueError("windows: none has an action grid (record_rollouts(..., action_grid=n))")
     rows = []
+    tied = nonfinite = 0
     for w in graded:
         true = np.linalg.norm(w.choice_ends - w.goals[None], axis=2).mean(axis=1)  # [G]
         if true.max() - true.min() < min_spread:
@@ -262,9 +267,18 @@ def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "
         points, goals, weights = neighbourhood_points(start, w.goals, neighbourhood, size)
         scores = np.asarray(score_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
                                        points, goals, cost=cost, goal_sigma=goal_sigma, pixel_weights=weights))
+        finite = np.isfinite(scores)
+        if not finite.any():
+            nonfinite += 1
+            continue
+        # VisualMPC keeps the best finite score; several equal best scores (e.g. every sample
+        # at log(eps) when no predicted mass reaches the goal) are a coin toss among them.
+        top = finite & (scores == np.nanmax(scores))
+        tied += int(top.all())
         best = true.min()
-        rows.append((true[int(np.argmax(scores))] - best, true.mean() - best, _spearman(scores, -true)))
+        rows.append((true[top].mean() - best, true.mean() - best, _spearman(scores[finite], -true[finite])))
     out: dict[str, Any] = {"windows": len(graded), "decisive": len(rows), "choices": int(graded[0].choices.shape[0]),
+                           "all_tied": tied, "non_finite": nonfinite,
                            "min_spread_px": float(min_spread), "cost": cost, "goal_sigma": float(goal_sigma),
                            "neighbourhood": float(neighbourhood)}
     if rows:
@@ -294,8 +308,9 @@ def format_ranking_table(results: dict[str, dict[str, Any]]) -> str:
         lambda r: not r.get("decisive"),
         f"{first['choices']} tied action sequences per window, scored as VisualMPC does (cost "
         f"{first['cost']}, neighbourhood {first['neighbourhood']:g} px); decisive: windows whose choices' true "
-        f"goal distances span >= {first['min_spread_px']:g} px (of {first['windows']}); regret: true goal distance "
-        "of the model's choice minus the best choice's (random: the grid's mean)",
+        f"goal distances span >= {first['min_spread_px']:g} px (of {first['windows']}; in {first['all_tied']} of them "
+        "every sequence scored the same); regret: true goal distance of the model's choice minus the best "
+        "choice's (ties: a random pick; random: the grid's mean)",
     )
 
 
