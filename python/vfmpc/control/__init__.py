@@ -1,5 +1,13 @@
 """Closed-loop control: visual MPC (paper Algorithm 1), pixel tracking and the baselines."""
-from vfmpc.control.baselines import DoNothing, MoveToGoal, OracleMPC, RandomPolicy, Servo, pixel_to_plane
+from vfmpc.control.baselines import (
+    DoNothing,
+    MoveToGoal,
+    OracleMPC,
+    RandomPolicy,
+    Servo,
+    pixel_to_plane,
+    simulated_pixels,
+)
 from vfmpc.control.controller import CEMController, CEMSchedule, Controller, PlanRecord
 from vfmpc.control.mpc import VisualMPC
 from vfmpc.control.tracking import (
@@ -31,4 +39,5 @@ __all__ = [
     "make_tracker",
     "pixel_to_plane",
     "rescale_pixels",
+    "simulated_pixels",
 ]

@@ -21,7 +21,25 @@ import numpy as np
 from vfmpc.control.controller import CEMController, CEMSchedule, Controller
 from vfmpc.control.tracking import DesignatedPoint, ground_truth_pixels
 
-__all__ = ["RandomPolicy", "MoveToGoal", "Servo", "OracleMPC", "DoNothing", "pixel_to_plane"]
+__all__ = ["RandomPolicy", "MoveToGoal", "Servo", "OracleMPC", "DoNothing", "pixel_to_plane", "simulated_pixels"]
+
+
+def simulated_pixels(env: Any, points: Sequence[DesignatedPoint], image_size: int,
+                     sequences: np.ndarray) -> np.ndarray:
+    """The true pixels of ``points`` after each action sequence of ``sequences`` [M, H, A],
+    every one rolled out from the current simulator state, which is restored afterwards:
+    [M, P, 2]."""
+    saved = env.get_sim_state()
+    ends = []
+    try:
+        for sequence in sequences:
+            env.set_sim_state(saved)
+            for action in sequence:
+                env.advance(action)
+            ends.append(ground_truth_pixels(env, points, image_size))
+    finally:
+        env.set_sim_state(saved)
+    return np.stack(ends)
 
 
 def pixel_to_plane(env: Any, pixels: np.ndarray, height: float, size: int | None = None) -> np.ndarray:
@@ -132,18 +150,8 @@ class OracleMPC(CEMController):
         self.image_size = int(np.asarray(obs["image"]).shape[0])
 
     def _score(self, actions: np.ndarray, iteration: int) -> tuple[np.ndarray, dict[str, Any]]:
-        env = self.env
         tic = time.perf_counter()
-        saved = env.get_sim_state()
-        scores = np.empty(actions.shape[0])
-        try:
-            for m in range(actions.shape[0]):
-                env.set_sim_state(saved)
-                for h in range(actions.shape[1]):
-                    env.advance(actions[m, h])
-                final = ground_truth_pixels(env, self.points, self.image_size)
-                scores[m] = -float(np.linalg.norm(final - self.goals, axis=1).sum())
-        finally:
-            env.set_sim_state(saved)
+        final = simulated_pixels(self.env, self.points, self.image_size, actions)
+        scores = -np.linalg.norm(final - self.goals[None], axis=2).sum(axis=1)
         self._timing["model_s"] += time.perf_counter() - tic
         return scores, {}

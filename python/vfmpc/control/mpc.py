@@ -19,7 +19,9 @@ import numpy as np
 
 from vfmpc.control.controller import CEMController, CEMSchedule, PlanRecord, _Best
 
-__all__ = ["VisualMPC", "neighbourhood_points"]
+__all__ = ["VisualMPC", "neighbourhood_points", "DEFAULT_NEIGHBOURHOOD"]
+
+DEFAULT_NEIGHBOURHOOD = 2.0  # px; chosen on the tune suite (see VisualMPC's docstring)
 
 
 def neighbourhood_points(pixels: np.ndarray, goals: np.ndarray, radius: float, image_size: int,
@@ -83,7 +85,7 @@ class VisualMPC(CEMController):
         overlap_tracking: bool = True,
         record: bool = True,
         seed: int = 0,
-        neighbourhood: float = 2.0,
+        neighbourhood: float = DEFAULT_NEIGHBOURHOOD,
         **schedule_overrides: Any,
     ):
         if cost not in COSTS:

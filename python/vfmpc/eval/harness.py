@@ -470,17 +470,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resamples", type=int, default=None, help="with --compare: bootstrap resamples (default 10000)")
 
 
+def _read_json(path: str, flag: str) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{flag}: cannot read {path}: {exc}") from None
+
+
 def _report_only(args: argparse.Namespace) -> int:
     from vfmpc.eval.report import format_report, merge_summaries
 
     try:
-        summaries = []
-        for path in args.report:
-            try:
-                summaries.append(json.loads(Path(path).read_text()))
-            except (OSError, json.JSONDecodeError) as exc:
-                raise ValueError(f"report: cannot read {path}: {exc}") from None
-        merged = merge_summaries(summaries)
+        merged = merge_summaries([_read_json(path, "report") for path in args.report])
     except ValueError as exc:
         print(f"vfmpc eval: error: {exc}", file=sys.stderr)
         return 2
@@ -493,10 +494,7 @@ def _report_only(args: argparse.Namespace) -> int:
 def _read_results(path: str, flag: str) -> dict:
     from vfmpc.eval.compare import method_labels
 
-    try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{flag}: cannot read {path}: {exc}") from None
+    data = _read_json(path, flag)
     method_labels(data, path)  # a results JSON, or an error naming the file
     return data
 

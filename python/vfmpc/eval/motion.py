@@ -107,27 +107,9 @@ def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int
             env.close()
 
 
-def _choice_ends(env: Any, task: Any, size: int, grid: np.ndarray) -> np.ndarray:
-    """The designated pixels' true positions after each sequence of ``grid``, every one
-    rolled out from the current simulator state (restored afterwards): [G, P, 2]."""
-    from vfmpc.control.tracking import ground_truth_pixels
-
-    saved = env.get_sim_state()
-    ends = []
-    try:
-        for sequence in grid:
-            env.set_sim_state(saved)
-            for action in sequence:
-                env.advance(action)
-            ends.append(ground_truth_pixels(env, task.designated, size))
-    finally:
-        env.set_sim_state(saved)
-    return np.stack(ends)
-
-
 def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | None,
                   speed: float, grid: np.ndarray | None = None) -> list[MotionWindow]:
-    from vfmpc.control import Servo
+    from vfmpc.control import Servo, simulated_pixels
     from vfmpc.control.tracking import ground_truth_pixels, make_tracker
 
     obs, _ = env.reset(seed=task.seed, options={"scene": task.scene()})
@@ -142,7 +124,7 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
     total = steps or task.steps
     for k in range(total):
         if grid is not None and k <= total - horizon:  # later steps start no window
-            choice_ends.append(_choice_ends(env, task, size, grid))
+            choice_ends.append(simulated_pixels(env, task.designated, size, grid))
         action = np.asarray(policy.act(env, obs), np.float32) * np.float32(speed)
         obs, _, terminated, truncated, _ = env.step(action)
         actions.append(action)
@@ -163,17 +145,24 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
     return windows
 
 
-def _predicted_maps(predictor: Any, window: MotionWindow) -> np.ndarray:
-    """The designated pixels' distributions after the window's actions, [P, h, w]."""
-    from vfmpc import propagate_cdna
-
-    pred = predictor.predict_flows(window.images, window.states, window.actions[None])
+def _cdna_flows(predictor: Any, images: np.ndarray, states: np.ndarray, sequences: np.ndarray,
+                start: np.ndarray) -> tuple[Any, np.ndarray]:
+    """The model's CDNA prediction for ``sequences`` [M, H, A] from one context, and the
+    designated pixels clipped to the image as VisualMPC clips them (a point the simulator
+    projects just off the image is scored at its edge)."""
+    pred = predictor.predict_flows(images, states, sequences)
     if getattr(pred, "kernels", None) is None:
         raise ValueError("checkpoint: pixel-motion scores push pixels through CDNA kernels; "
                          "this model predicts no kernels (a DNA model?)")
     size = pred.masks.shape[-1]
-    # As VisualMPC does: a point the simulator projects just off the image is scored at its edge.
-    start = np.clip(np.asarray(window.start, np.float64), 0.0, size - 1.0)
+    return pred, np.clip(np.asarray(start, np.float64), 0.0, size - 1.0)
+
+
+def _predicted_maps(predictor: Any, window: MotionWindow) -> np.ndarray:
+    """The designated pixels' distributions after the window's actions, [P, h, w]."""
+    from vfmpc import propagate_cdna
+
+    pred, start = _cdna_flows(predictor, window.images, window.states, window.actions[None], window.start)
     return np.asarray(propagate_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
                                      start))[0]
 
@@ -244,14 +233,11 @@ def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "
     """How well ``predictor`` chooses among each window's action grid when its sequences are
     scored as ``VisualMPC`` scores them (default: its default cost and neighbourhood); see
     the module docstring. Windows need ``record_rollouts(..., action_grid=n)``."""
-    import inspect
-
     from vfmpc import score_cdna
-    from vfmpc.control import VisualMPC
-    from vfmpc.control.mpc import neighbourhood_points
+    from vfmpc.control.mpc import DEFAULT_NEIGHBOURHOOD, neighbourhood_points
 
     if neighbourhood is None:
-        neighbourhood = inspect.signature(VisualMPC).parameters["neighbourhood"].default
+        neighbourhood = DEFAULT_NEIGHBOURHOOD
     graded = [w for w in windows if w.choices is not None]
     if not graded:
         raise ValueError("windows: none has an action grid (record_rollouts(..., action_grid=n))")
@@ -261,10 +247,8 @@ def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "
         true = np.linalg.norm(w.choice_ends - w.goals[None], axis=2).mean(axis=1)  # [G]
         if true.max() - true.min() < min_spread:
             continue
-        pred = predictor.predict_flows(w.images, w.states, w.choices)
-        size = pred.masks.shape[-1]
-        start = np.clip(np.asarray(w.start, np.float64), 0.0, size - 1.0)
-        points, goals, weights = neighbourhood_points(start, w.goals, neighbourhood, size)
+        pred, start = _cdna_flows(predictor, w.images, w.states, w.choices, w.start)
+        points, goals, weights = neighbourhood_points(start, w.goals, neighbourhood, pred.masks.shape[-1])
         scores = np.asarray(score_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
                                        points, goals, cost=cost, goal_sigma=goal_sigma, pixel_weights=weights))
         finite = np.isfinite(scores)
