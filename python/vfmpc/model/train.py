@@ -27,7 +27,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, NoReturn, Sequence
 
 import numpy as np
 import torch
@@ -228,6 +228,18 @@ def init_distributed() -> Dist:
     backend = "nccl" if torch.cuda.is_available() else "gloo"
     dist.init_process_group(backend=backend)
     return Dist(rank=dist.get_rank(), world=dist.get_world_size(), local_rank=int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def exit_ddp_worker() -> NoReturn:
+    """End a finished torchrun worker without interpreter finalisation. A gloo worker thread
+    may still be releasing the last collective's work, whose tensors have Python objects, while
+    the interpreter finalises; taking the GIL then ends that thread inside a C++ destructor and
+    std::terminate aborts the process (SIGABRT after a finished run: 3 of 103 runs here, the
+    stack traced with gdb; pytorch/pytorch#179291). Every file this run writes is closed or
+    renamed into place before this is called."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 def parameter_digest(model: torch.nn.Module) -> str:
@@ -549,6 +561,7 @@ def run(args: argparse.Namespace) -> int:
     from vfmpc.data import PushDataset
 
     ranks = init_distributed()
+    succeeded = False
     try:
         if ranks.active and "VFMPC_THREADS" not in os.environ and not torch.cuda.is_available():
             torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", ranks.world))))
@@ -579,10 +592,15 @@ def run(args: argparse.Namespace) -> int:
             val = ", ".join(f"{k}={v:.4g}" for k, v in result.val.items())
             print(f"vfmpc train: {status} at step {result.step}, loss {result.last_loss:.5g}"
                   f"{', ' + val if val else ''}; {result.elapsed_s / 60:.1f} min", file=sys.stderr)
+        succeeded = True
         return 0
     finally:
         if ranks.active:
+            if succeeded:
+                dist.barrier()  # no rank tears down while another still saves or gathers
             dist.destroy_process_group()
+            if succeeded:
+                exit_ddp_worker()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
