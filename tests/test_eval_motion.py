@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from vfmpc.eval.motion import MotionWindow, record_rollouts, score_motion
+from vfmpc.eval.motion import MotionWindow, record_rollouts, score_motion, transform_motions
 from vfmpc.eval.tasks import TaskSuite, load_tasks
 
-from test_control_mpc import GAIN, SIZE, ShiftPredictor
+from test_control_mpc import GAIN, SIZE, ShiftPredictor, shift_kernel
 
 
 class FrozenPredictor(ShiftPredictor):
@@ -22,9 +22,11 @@ class FrozenPredictor(ShiftPredictor):
 
 
 def window(start, true_move, actions) -> MotionWindow:
+    """A window whose pixel moves by ``true_move`` in all, evenly over its steps."""
     start = np.array([start], np.float64)
+    move = np.asarray(true_move, np.float64)
     return MotionWindow("t", 0, np.zeros((2, SIZE, SIZE, 3), np.uint8), np.zeros((2, 3), np.float32),
-                        np.asarray(actions, np.float32), start, start + np.asarray(true_move, np.float64))
+                        np.asarray(actions, np.float32), start, start + move, first=start + move / len(actions))
 
 
 H = 3
@@ -46,6 +48,29 @@ def test_scores_of_a_known_flow():
     assert moving["lateral"] == pytest.approx(0.0, abs=1e-4)
     assert moving["stay"] == pytest.approx(moving["true_motion"])
     assert every["error"] == pytest.approx((0 + GAIN * H + 0.2) / 3, abs=1e-4)
+
+
+def test_first_step_diagnosis_separates_wrong_masks_from_wrong_kernels():
+    # ShiftPredictor: one kernel (mask 1 everywhere) moving GAIN px per step along the action
+    shifted = score_motion(ShiftPredictor(), WINDOWS)["first_step"]
+    assert shifted["points"] == 2  # the third window moves 0.2/3 px in its first step
+    assert shifted["true_motion"] == pytest.approx(1.5 * GAIN)
+    assert shifted["still_share"] == pytest.approx(0.0, abs=1e-6)
+    assert shifted["best_transform_ratio"] == pytest.approx(2 / 3, abs=1e-5)  # right once, half the other time
+    # a model whose every transform keeps content still: all weight on still transforms
+    frozen = score_motion(FrozenPredictor(), WINDOWS)["first_step"]
+    assert frozen["still_share"] == pytest.approx(1.0) and frozen["best_transform_ratio"] == pytest.approx(0.0, abs=1e-6)
+    # windows without a first-step truth (hand-made, or from older code) are left out of it
+    bare = [MotionWindow(w.task, w.step, w.images, w.states, w.actions, w.start, w.end) for w in WINDOWS]
+    assert score_motion(ShiftPredictor(), bare)["first_step"] == {"points": 0}
+
+
+def test_transform_motions_follow_the_flow_operator_convention():
+    shifts = np.array([[1.0, -2.0], [0.5, 0.25], [0.0, 0.0]])
+    kernels = np.stack([shift_kernel(d) for d in shifts])
+    moves = transform_motions(kernels)
+    np.testing.assert_allclose(moves, np.vstack([[0.0, 0.0], shifts]), atol=1e-6)  # channel 0: identity
+    np.testing.assert_allclose(transform_motions(2.0 * kernels), moves, atol=1e-6)  # unnormalised kernels too
 
 
 def test_sideways_and_backwards_predictions():
@@ -88,6 +113,8 @@ def test_rollout_windows_chain_frames_and_ground_truth(short_suite):
         np.testing.assert_array_equal(a.actions[1], b.actions[0])
     for a, b in zip(windows, windows[2:]):
         np.testing.assert_allclose(a.end, b.start)
+    for a, b in zip(windows, windows[1:]):
+        np.testing.assert_allclose(a.first, b.start)  # one step on
     # the servo pushes the object: its pixel moves over the rollout
     assert np.linalg.norm(windows[-1].end - first.start) > 1.0
     with pytest.raises(ValueError, match="horizon"):

@@ -14,7 +14,14 @@ simulator's projection ``horizon`` steps later:
 - ``motion_ratio``: predicted motion along the true motion over the true motion (1 is right,
   0 is "nothing moves"), and ``lateral``: the mean error across it;
 - over the windows where the pixel truly moved at least ``min_motion`` px (``moving``) and
-  over all windows (``all``).
+  over all windows (``all``);
+- ``first_step``: *why* a CDNA model under-predicts, from its first predicted step where the
+  pixel truly moved at least ``min_motion`` px in that step. At the pixel's true position after
+  the step, ``still_share`` is the mask weight on transforms that move content less than
+  ``STILL_PX`` (the identity channel and near-identity kernels: "this pixel is background"),
+  and ``best_transform_ratio`` is the motion along the true one of the transform that moves
+  most that way, over the true motion. A model whose best transform ratio is near 1 but whose
+  still share is high has learnt the motion (for the pusher) but not which pixels share it.
 
 With ``action_grid = n`` (``vfmpc model-eval --rank-actions n``) every window also holds the
 outcome the planner has to choose among: ``n × n`` tied action sequences spread over the
@@ -44,11 +51,12 @@ import numpy as np
 from vfmpc.eval.tasks import TaskSuite
 
 __all__ = ["MotionWindow", "record_rollouts", "score_motion", "format_motion_table", "motion_sheet",
-           "action_grid_sequences", "score_ranking", "format_ranking_table"]
+           "action_grid_sequences", "score_ranking", "format_ranking_table", "transform_motions"]
 
 DEFAULT_HORIZON = 3
 MIN_MOTION_PX = 0.5
 MIN_SPREAD_PX = 0.5
+STILL_PX = 0.25  # a transform moving content less than this counts as "keeps the pixel still"
 
 
 class MotionWindow:
@@ -57,14 +65,17 @@ class MotionWindow:
     action grid: the goals, the grid's sequences ``choices`` [G, H, A] and the designated
     pixels' true positions after each, ``choice_ends`` [G, P, 2]."""
 
-    __slots__ = ("task", "step", "images", "states", "actions", "start", "end", "goals", "choices", "choice_ends")
+    __slots__ = ("task", "step", "images", "states", "actions", "start", "end", "first", "goals", "choices",
+                 "choice_ends")
 
     def __init__(self, task: str, step: int, images: np.ndarray, states: np.ndarray, actions: np.ndarray,
                  start: np.ndarray, end: np.ndarray, goals: np.ndarray | None = None,
-                 choices: np.ndarray | None = None, choice_ends: np.ndarray | None = None) -> None:
+                 choices: np.ndarray | None = None, choice_ends: np.ndarray | None = None,
+                 first: np.ndarray | None = None) -> None:
         self.task, self.step = task, step
         self.images, self.states, self.actions = images, states, actions
         self.start, self.end = start, end
+        self.first = first  # [P, 2] true pixels after the first action (None: not recorded)
         self.goals, self.choices, self.choice_ends = goals, choices, choice_ends
 
 
@@ -141,7 +152,8 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
         st = [states[max(k - 1, 0)], states[k]]
         extra = {} if grid is None else {"goals": goals, "choices": grid, "choice_ends": choice_ends[k]}
         windows.append(MotionWindow(task.name, k, np.stack(ctx), np.stack(st),
-                                    np.stack(actions[k:k + horizon]), truth[k], truth[k + horizon], **extra))
+                                    np.stack(actions[k:k + horizon]), truth[k], truth[k + horizon],
+                                    first=truth[k + 1], **extra))
     return windows
 
 
@@ -158,21 +170,54 @@ def _cdna_flows(predictor: Any, images: np.ndarray, states: np.ndarray, sequence
     return pred, np.clip(np.asarray(start, np.float64), 0.0, size - 1.0)
 
 
-def _predicted_maps(predictor: Any, window: MotionWindow) -> np.ndarray:
-    """The designated pixels' distributions after the window's actions, [P, h, w]."""
+def _predicted_maps(predictor: Any, window: MotionWindow) -> tuple[np.ndarray, Any]:
+    """The designated pixels' distributions after the window's actions, [P, h, w], and the
+    model's prediction they came from."""
     from vfmpc import propagate_cdna
 
     pred, start = _cdna_flows(predictor, window.images, window.states, window.actions[None], window.start)
-    return np.asarray(propagate_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
-                                     start))[0]
+    maps = np.asarray(propagate_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks), start))[0]
+    return maps, pred
 
 
-def _expected_positions(predictor: Any, window: MotionWindow) -> np.ndarray:
-    maps = _predicted_maps(predictor, window)
+def _expected(maps: np.ndarray) -> np.ndarray:
     h, w = maps.shape[1:]
     rows, cols = np.mgrid[:h, :w]
     mass = maps.sum(axis=(1, 2))
     return np.stack([(maps * rows).sum(axis=(1, 2)) / mass, (maps * cols).sum(axis=(1, 2)) / mass], axis=1)
+
+
+def transform_motions(kernels: np.ndarray) -> np.ndarray:
+    """How far each mask channel's transform moves image content, [C + 1, 2] (drow, dcol) px,
+    for one step's kernels [C, k, k]: channel 0 is the identity. ``apply_cdna`` and the flow
+    operator pull content from ``x + d`` where a kernel has mass at offset ``d``, so content
+    moves by minus the kernel's centroid offset."""
+    k = kernels.shape[-1]
+    offsets = np.stack(np.mgrid[:k, :k], axis=-1).reshape(-1, 2) - k // 2
+    flat = np.asarray(kernels, np.float64).reshape(kernels.shape[0], -1)
+    moves = -(flat @ offsets) / flat.sum(axis=1, keepdims=True)
+    return np.vstack([np.zeros((1, 2)), moves])
+
+
+def _first_step_rows(pred: Any, window: MotionWindow, min_motion: float) -> list[tuple[float, float, float]]:
+    """(true first-step motion, still share, best transform's motion along it) per designated
+    pixel that truly moved at least ``min_motion`` px in the window's first step."""
+    if window.first is None:
+        return []
+    kernels, masks = pred.kernels[0, 0], pred.masks[0, 0]  # [C, k, k], [C + 1, h, w]
+    moves = transform_motions(kernels)
+    still = np.linalg.norm(moves, axis=1) < STILL_PX
+    size = masks.shape[-1]
+    rows = []
+    for p in range(len(window.start)):
+        true_move = window.first[p] - window.start[p]
+        length = float(np.linalg.norm(true_move))
+        if length < min_motion:
+            continue
+        r, c = np.clip(np.rint(window.first[p]).astype(int), 0, size - 1)
+        weights = masks[:, r, c]
+        rows.append((length, float(weights[still].sum() / weights.sum()), float((moves @ (true_move / length)).max())))
+    return rows
 
 
 def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: float = MIN_MOTION_PX) -> dict[str, Any]:
@@ -180,8 +225,11 @@ def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: fl
     if not windows:
         raise ValueError("windows: nothing to score (no task had enough steps for the horizon)")
     rows = []
+    first_rows: list[tuple[float, float, float]] = []
     for window in windows:
-        predicted = _expected_positions(predictor, window)
+        maps, pred = _predicted_maps(predictor, window)
+        predicted = _expected(maps)
+        first_rows += _first_step_rows(pred, window, min_motion)
         for p in range(len(window.start)):
             true_move = window.end[p] - window.start[p]
             pred_move = predicted[p] - window.start[p]
@@ -206,8 +254,13 @@ def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: fl
             "lateral": float(part[:, 3].mean()),
         }
 
+    first: dict[str, Any] = {"points": len(first_rows)}
+    if first_rows:
+        part = np.asarray(first_rows)
+        first.update(true_motion=float(part[:, 0].mean()), still_share=float(part[:, 1].mean()),
+                     best_transform_ratio=float(part[:, 2].sum() / part[:, 0].sum()))
     return {"moving": summary(table[:, 0] >= min_motion), "all": summary(np.ones(len(table), bool)),
-            "windows": len(windows), "min_motion_px": float(min_motion),
+            "first_step": first, "windows": len(windows), "min_motion_px": float(min_motion),
             "horizon": int(windows[0].actions.shape[0])}
 
 
@@ -299,19 +352,29 @@ def format_ranking_table(results: dict[str, dict[str, Any]]) -> str:
 
 
 def format_motion_table(results: dict[str, dict[str, Any]]) -> str:
-    """One row per checkpoint: the moving windows' scores, then all windows' error."""
+    """One row per checkpoint: the moving windows' scores, all windows' error, and the first
+    predicted step's still share and best transform ratio."""
     first = next(iter(results.values()))
+
+    def first_step(r: dict[str, Any]) -> str:
+        f = r.get("first_step", {})
+        if not f.get("points"):
+            return f"{'-':>6} {'-':>6}"
+        return f"{f['still_share']:>6.2f} {f['best_transform_ratio']:>6.2f}"
+
     return _checkpoint_table(
         results,
         f"{'checkpoint':<40} {'points':>7} {'true px':>8} {'error':>6} {'stay':>6} {'ratio':>6} {'lateral':>8} "
-        f"{'all: error':>10} {'stay':>6}",
+        f"{'all: error':>10} {'stay':>6} {'still':>6} {'best':>6}",
         lambda r: (f"{r['moving']['points']:>7} {r['moving']['true_motion']:>8.2f} {r['moving']['error']:>6.2f} "
                    f"{r['moving']['stay']:>6.2f} {r['moving']['motion_ratio']:>6.2f} {r['moving']['lateral']:>8.2f} "
-                   f"{r['all']['error']:>10.2f} {r['all']['stay']:>6.2f}"),
+                   f"{r['all']['error']:>10.2f} {r['all']['stay']:>6.2f} {first_step(r)}"),
         lambda r: r["moving"].get("points", 0) == 0,
         f"{first['windows']} windows of H = {first['horizon']} steps; points: (window, designated pixel) pairs "
         f"whose true motion is >= {first['min_motion_px']:g} px; ratio: predicted motion along the true one / "
-        "true motion",
+        f"true motion; still / best (first predicted step, pixels that truly moved >= {first['min_motion_px']:g} px "
+        f"in it): mask weight on transforms moving content < {STILL_PX:g} px, and the best transform's motion "
+        "along the true one / true motion",
     )
 
 
@@ -334,6 +397,6 @@ def motion_sheet(predictors: dict[str, Any], windows: Sequence[MotionWindow], co
         tiles.append(draw_markers(_upscale(frame, panel), size, truth=w.start, goals=w.end))
         labels.append(f"{w.task} step {w.step}: {np.linalg.norm(w.end - w.start, axis=1).mean():.1f} px")
         for name, predictor in predictors.items():
-            tiles.append(zoomed_heatmap(_predicted_maps(predictor, w), frame, size, w.start, w.end, panel))
+            tiles.append(zoomed_heatmap(_predicted_maps(predictor, w)[0], frame, size, w.start, w.end, panel))
             labels.append(name[-24:])
     return contact_sheet(tiles, 1 + len(predictors), labels, panel)
