@@ -148,6 +148,18 @@ def test_cli_rejects_bad_arguments(capsys):
     assert "only applies to cost=logprob" in capsys.readouterr().err
 
 
+def test_a_bad_method_option_fails_before_any_episode_runs():
+    suite = load_tasks("default")
+    ran = []
+    for bad, message in (("oracle_mpc[keep_elites=2]", r"oracle_mpc\[keep_elites=2.0\]: keep_elites: expected a share"),
+                         ("oracle_mpc[horizon=3;step_weights=1:1]", "no option"),
+                         ("oracle_mpc[replan_samples=0]", "replan_samples")):
+        with pytest.raises(ValueError, match=message):
+            evaluate(suite, parse_methods(f"initial,{bad}"), config=EvalConfig(steps=1), progress=False,
+                     on_episode=lambda label, record, trace: ran.append(label))
+    assert ran == []  # "initial" comes first in the list, yet none of its episodes ran
+
+
 def test_angle_metrics_on_a_rotate_task():
     suite = load_tasks("rotate")
     suite = TaskSuite(suite.name, suite.image_size, suite.tasks[:1], "")

@@ -385,6 +385,15 @@ def evaluate(
             f"checkpoint: the model predicts {predictor.image_size}x{predictor.image_size} frames "
             f"but the tasks are at {suite.image_size}x{suite.image_size}"
         )
+    # Build every method once before any episode runs: a bad option (keep_elites=2, a
+    # step_weights list of the wrong length) fails now, not after other methods' episodes.
+    for spec in methods:
+        if not suite.tasks:
+            break
+        try:
+            make_controller(spec, suite.tasks[0], predictor, config, 0).close()
+        except (ValueError, TypeError) as err:
+            raise type(err)(f"methods: {spec.label}: {err}") from err
     key = _config_key(suite, config, checkpoint_name, seed)
     partial = Path(partial_path) if partial_path else None
     done = _load_partial(partial, key) if partial else {}
