@@ -24,6 +24,8 @@ $(STAMP): $(PY) pyproject.toml
 	touch $(STAMP)
 
 build: $(STAMP)
+	# A per-version extension left by an older build would shadow the abi3 one on import.
+	rm -f python/vfmpc/_core.cpython-*.so
 	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin develop --release
 
 setup: build
