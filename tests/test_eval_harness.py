@@ -132,6 +132,8 @@ def test_method_specs_parse_and_fail_clearly():
         ("visual_mpc[tracker]", "key=value"),
         ("visual_mpc[step_weights=1:x]", "bad value"),
         ("servo[action_limit=0.5]", "no option"),
+        ("oracle_mpc[keep_elites=2]", r"oracle_mpc\[keep_elites=2.0\]: keep_elites: expected a share"),
+        ("visual_mpc[replan_samples=0]", "replan_samples"),
         ("initial,initial", "duplicate"),
         ("", "no method"),
     ]:
@@ -149,14 +151,18 @@ def test_cli_rejects_bad_arguments(capsys):
 
 
 def test_a_bad_method_option_fails_before_any_episode_runs():
+    # Specs built directly (as a library caller may) skip parse_methods' checks; evaluate
+    # builds every method before running any episode.
     suite = load_tasks("default")
     ran = []
-    for bad, message in (("oracle_mpc[keep_elites=2]", r"oracle_mpc\[keep_elites=2.0\]: keep_elites: expected a share"),
-                         ("oracle_mpc[horizon=3;step_weights=1:1]", "no option"),
-                         ("oracle_mpc[replan_samples=0]", "replan_samples")):
+    for options, message in (((("keep_elites", 2.0),), r"oracle_mpc\[keep_elites=2.0\]: keep_elites: expected a share"),
+                             ((("replan_samples", 0),), "replan_samples")):
         with pytest.raises(ValueError, match=message):
-            evaluate(suite, parse_methods(f"initial,{bad}"), config=EvalConfig(steps=1), progress=False,
+            evaluate(suite, [harness.MethodSpec("initial"), harness.MethodSpec("oracle_mpc", options)],
+                     config=EvalConfig(steps=1), progress=False,
                      on_episode=lambda label, record, trace: ran.append(label))
+    with pytest.raises(ValueError, match="no option"):
+        parse_methods("initial,oracle_mpc[horizon=3;step_weights=1:1]")
     assert ran == []  # "initial" comes first in the list, yet none of its episodes ran
 
 

@@ -119,7 +119,14 @@ def parse_methods(text: str | Sequence[str]) -> list[MethodSpec]:
                 raise ValueError(f"methods: {item!r}: options are key=value separated by ';'")
             key, value = (s.strip() for s in pair.split("=", 1))
             options.append((key, _parse_option(kind, key, value)))
-        specs.append(MethodSpec(kind, tuple(options)))
+        spec = MethodSpec(kind, tuple(options))
+        schedule = {k: v for k, v in options if k in CEMSchedule.__dataclass_fields__}
+        if schedule:  # the schedule checks its own bounds (keep_elites=2, replan_samples=0)
+            try:
+                CEMSchedule(**schedule)
+            except ValueError as err:
+                raise ValueError(f"methods: {spec.label}: {err}") from None
+        specs.append(spec)
     if not specs:
         raise ValueError("methods: no method given")
     labels = [s.label for s in specs]
@@ -385,11 +392,10 @@ def evaluate(
             f"checkpoint: the model predicts {predictor.image_size}x{predictor.image_size} frames "
             f"but the tasks are at {suite.image_size}x{suite.image_size}"
         )
-    # Build every method once before any episode runs: a bad option (keep_elites=2, a
-    # step_weights list of the wrong length) fails now, not after other methods' episodes.
-    for spec in methods:
-        if not suite.tasks:
-            break
+    # Build every method once before any episode runs: a bad option (a step_weights list of
+    # the wrong length, a negative neighbourhood, specs not made by parse_methods) fails now,
+    # not after other methods' episodes.
+    for spec in methods if suite.tasks else ():
         try:
             make_controller(spec, suite.tasks[0], predictor, config, 0).close()
         except (ValueError, TypeError) as err:
