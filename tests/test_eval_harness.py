@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from vfmpc.eval import harness
-from vfmpc.eval.harness import EvalConfig, evaluate, parse_methods
+from vfmpc.eval.episode import EvalConfig, along_across
+from vfmpc.eval.harness import evaluate
+from vfmpc.eval.methods import MethodSpec, make_controller, parse_methods
 from vfmpc.eval.tasks import TaskSuite, load_tasks
 
 SMALL_MPC = "visual_mpc[first_samples=8;first_iterations=2;replan_samples=8;elites=4]"
@@ -158,7 +160,7 @@ def test_a_bad_method_option_fails_before_any_episode_runs():
     for options, message in (((("keep_elites", 2.0),), r"oracle_mpc\[keep_elites=2.0\]: keep_elites: expected a share"),
                              ((("replan_samples", 0),), "replan_samples")):
         with pytest.raises(ValueError, match=message):
-            evaluate(suite, [harness.MethodSpec("initial"), harness.MethodSpec("oracle_mpc", options)],
+            evaluate(suite, [MethodSpec("initial"), MethodSpec("oracle_mpc", options)],
                      config=EvalConfig(steps=1), progress=False,
                      on_episode=lambda label, record, trace: ran.append(label))
     with pytest.raises(ValueError, match="no option"):
@@ -211,26 +213,26 @@ def test_method_options_reach_the_controllers():
     tuned, plain, oracle = parse_methods(
         "visual_mpc[neighbourhood=0;action_limit=0.3;step_weights=0:0:1],visual_mpc,oracle_mpc[action_limit=1]"
     )
-    mpc = harness.make_controller(tuned, task, Predictor(), config, seed=0)
+    mpc = make_controller(tuned, task, Predictor(), config, seed=0)
     assert mpc.neighbourhood == 0.0 and mpc.schedule.action_limit == 0.3
     assert mpc.planner.high == pytest.approx([0.3, 0.3]) and list(mpc.step_weights) == [0.0, 0.0, 1.0]
-    default = harness.make_controller(plain, task, Predictor(), config, seed=0)
+    default = make_controller(plain, task, Predictor(), config, seed=0)
     assert default.neighbourhood == 2.0 and default.schedule.action_limit == 0.5 and default.step_weights is None
-    assert harness.make_controller(oracle, task, None, config, seed=0).planner.high == [1.0, 1.0]
+    assert make_controller(oracle, task, None, config, seed=0).planner.high == [1.0, 1.0]
     with pytest.raises(ValueError, match="action_limit"):
-        harness.make_controller(parse_methods("visual_mpc[action_limit=2]")[0], task, Predictor(), config, seed=0)
+        make_controller(parse_methods("visual_mpc[action_limit=2]")[0], task, Predictor(), config, seed=0)
 
 
 def test_final_error_splits_along_and_across_the_push():
     start, goal = np.array([[10.0, 10.0]]), np.array([[10.0, 15.0]])
-    split = harness._along_across(start, goal, np.array([[11.0, 16.0]]))
+    split = along_across(start, goal, np.array([[11.0, 16.0]]))
     assert split["final_along"] == [pytest.approx(1.0)]  # one pixel past the goal
     assert [abs(v) for v in split["final_across"]] == [pytest.approx(1.0)]
-    short = harness._along_across(start, goal, np.array([[10.0, 13.5]]))
+    short = along_across(start, goal, np.array([[10.0, 13.5]]))
     assert short["final_along"] == [pytest.approx(-1.5)] and short["final_across"] == [pytest.approx(0.0)]
-    assert harness._along_across(start, start, start) == {}  # no direction: nothing to split
+    assert along_across(start, start, start) == {}  # no direction: nothing to split
     # Two ends pushed opposite ways, both ending 1 px short: the signed errors do not cancel.
-    ends = harness._along_across(np.array([[10.0, 10.0], [10.0, 20.0]]), np.array([[10.0, 5.0], [10.0, 25.0]]),
+    ends = along_across(np.array([[10.0, 10.0], [10.0, 20.0]]), np.array([[10.0, 5.0], [10.0, 25.0]]),
                                  np.array([[10.0, 6.0], [10.0, 24.0]]))
     assert ends["final_along"] == [pytest.approx(-1.0), pytest.approx(-1.0)]
     from vfmpc.eval.report import format_table, summarize

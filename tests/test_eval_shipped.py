@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from vfmpc.control import CEMSchedule, VisualMPC
-from vfmpc.eval.harness import CachedCameraEnv, EvalConfig, MethodSpec, run_episode
+from vfmpc.eval.episode import CachedCameraEnv, EvalConfig, run_episode
 from vfmpc.eval.tasks import load_tasks
 
 STEPS = 6
@@ -38,7 +38,7 @@ def test_short_episode_with_the_shipped_checkpoint(predictor, env, task_index):
     suite = load_tasks("default")
     task = suite.tasks[task_index]
     controller = VisualMPC(predictor, schedule=CEMSchedule(), seed=0)
-    record = run_episode(env, suite, task, MethodSpec("visual_mpc"), controller, EvalConfig(steps=STEPS))
+    record = run_episode(env, suite, task, controller, EvalConfig(steps=STEPS))
     assert record["steps"] == STEPS and not record["truncated"]
     # The paper's schedule ran: one first plan (J=4, M=40) and STEPS-1 replans (J=1, M=20).
     timings = controller.timings

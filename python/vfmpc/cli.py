@@ -12,7 +12,7 @@ import sys
 SUBCOMMANDS = {
     "collect": ("vfmpc.data.collect", "collect random-push episodes into HDF5 shards"),
     "train": ("vfmpc.model.train", "train the CDNA video prediction model"),
-    "model-eval": ("vfmpc.model.evaluate", "PSNR/SSIM of model predictions vs copy-last-frame; --tasks: designated-pixel motion"),
+    "model-eval": ("vfmpc.eval.model_eval", "PSNR/SSIM of model predictions vs copy-last-frame; --tasks: designated-pixel motion"),
     "eval": ("vfmpc.eval.harness", "closed-loop evaluation of visual MPC and baselines"),
     "demo": ("vfmpc.demo", "the default evaluation suite with the shipped checkpoint"),
 }

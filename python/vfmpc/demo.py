@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from vfmpc.eval.harness import METHODS, EvalConfig, evaluate, parse_methods, write_json_atomic
-from vfmpc.eval.report import format_report, summarize
+from vfmpc.eval.harness import evaluate_suite
+from vfmpc.eval.methods import METHODS, parse_methods
+from vfmpc.eval.report import format_report
 from vfmpc.eval.tasks import load_tasks
 
 __all__ = ["add_arguments", "run"]
@@ -66,38 +66,24 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    predictor = None
-    if any(m.kind == "visual_mpc" for m in methods):
-        from vfmpc.model import load_predictor
-
-        predictor = load_predictor(args.checkpoint)
     episodes = len(methods) * len(suite.tasks) * args.repeats
     print(
         f"vfmpc demo: {len(suite.tasks)} tasks of suite '{suite.name}' x {len(methods)} methods "
         f"x {args.repeats} repeat(s) = {episodes} episodes; checkpoint '{args.checkpoint}'"
     )
-    start = time.perf_counter()
-    config = EvalConfig()
     last_frames = _LastFrames(suite.image_size)
-    results = evaluate(
+    summary = evaluate_suite(
         suite,
         methods,
-        predictor,
+        str(args.checkpoint),
         repeats=args.repeats,
         seed=args.seed,
-        config=config,
         gif_dir=None if args.no_gif else out / "gifs",
-        partial_path=out / "demo.partial.jsonl",
-        checkpoint_name=str(args.checkpoint),
+        json_path=out / "demo.json",
         on_episode=last_frames,
     )
-    summary = summarize(results, suite=suite.name, config=config.__dict__, checkpoint=str(args.checkpoint))
-    summary["seed"], summary["repeats"] = args.seed, args.repeats
-    summary["wall_s"] = time.perf_counter() - start
     print()
     print(format_report(summary))
-    write_json_atomic(out / "demo.json", summary)
-    (out / "demo.partial.jsonl").unlink(missing_ok=True)
     print(f"\nresults: {out / 'demo.json'}")
     if not args.no_gif:
         sheet = last_frames.write(out / "summary.png", columns=len(suite.tasks))

@@ -1,8 +1,7 @@
 """``vfmpc collect``: random-push episodes from ``PushEnv`` into HDF5 shards.
 
-Episode ``i`` is generated from ``numpy.random.SeedSequence([seed, i, attempt])`` only, so the
-data do not depend on the number of workers or on interruptions; a rare episode in which an
-object leaves the table is redrawn with the next ``attempt``. Shards are written to a
+Episodes come from ``vfmpc.data.episodes`` (each from its seed alone, so the data do not
+depend on the number of workers or on interruptions). Shards are written to a
 temporary name and renamed when complete; rerunning the same command skips finished shards.
 A ``collection.json`` in the output folder records the settings, and a rerun with different
 settings is refused (use a new ``--out``). Only one ``vfmpc collect`` may write to a folder
@@ -18,119 +17,15 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from vfmpc.data import shards as shard_io
+from vfmpc.data.episodes import DEFAULT_SPEED, CollectConfig, make_env, run_episode
 
-MAX_ATTEMPTS = 20
 MANIFEST = "collection.json"
-PUSHER_NEAR_OBJECT_PROB = 0.7
-DEFAULT_SPEED = (0.6, 1.0)
-
-
-@dataclass(frozen=True)
-class CollectConfig:
-    episodes: int
-    steps: int
-    seed: int
-    family: str = "train"
-    image_size: int = 64
-    num_objects: tuple[int, int] = (1, 3)
-    episodes_per_shard: int = 25
-    num_robots: int = 10
-    lift: bool = False
-    speed: tuple[float, float] = DEFAULT_SPEED  # RandomPusher's per-step speed range
-
-    def validate(self) -> None:
-        from vfmpc.sim.objects import FAMILIES
-        from vfmpc.sim.scene import MAX_OBJECTS_PER_SCENE
-
-        checks = [("episodes", self.episodes >= 1), ("steps", self.steps >= 1),
-                  ("seed", self.seed >= 0), ("image_size", 8 <= self.image_size <= 1024),
-                  ("episodes_per_shard", self.episodes_per_shard >= 1),
-                  ("num_robots", self.num_robots >= 1),
-                  ("num_objects", 1 <= self.num_objects[0] <= self.num_objects[1]
-                   <= MAX_OBJECTS_PER_SCENE),
-                  ("speed", len(self.speed) == 2 and 0.0 <= self.speed[0] <= self.speed[1] <= 1.0)]
-        for name, ok in checks:
-            if not ok:
-                raise ValueError(f"{name}: invalid value {getattr(self, name)!r}")
-        if self.family not in FAMILIES:
-            raise ValueError(f"objects: must be one of {FAMILIES}, got {self.family!r}")
-
-    @property
-    def num_shards(self) -> int:
-        return -(-self.episodes // self.episodes_per_shard)
-
-    def shard_episodes(self, shard: int) -> range:
-        start = shard * self.episodes_per_shard
-        return range(start, min(start + self.episodes_per_shard, self.episodes))
-
-    def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["num_objects"] = list(self.num_objects)
-        d["speed"] = [float(v) for v in self.speed]
-        if tuple(d["speed"]) == DEFAULT_SPEED:
-            del d["speed"]  # manifests written before the setting existed stay valid
-        return d
-
-
-def episode_seed(seed: int, index: int, attempt: int) -> np.random.SeedSequence:
-    return np.random.SeedSequence([int(seed), int(index), int(attempt)])
-
-
-def make_env(cfg: CollectConfig):
-    from vfmpc.sim import PushEnv
-
-    return PushEnv(image_size=cfg.image_size, num_objects=cfg.num_objects,
-                   object_family=cfg.family, lift=cfg.lift)
-
-
-def run_episode(env, cfg: CollectConfig, index: int, robot: int | None = None
-                ) -> dict[str, Any]:
-    """One random-push episode, identical for a given (seed, index) wherever it runs;
-    ``robot`` overrides the seeded camera id (previews only)."""
-    from vfmpc.data.pushes import RandomPusher, moved_objects
-    from vfmpc.sim.scene import sample_scene
-
-    for attempt in range(MAX_ATTEMPTS):
-        seq = episode_seed(cfg.seed, index, attempt)
-        seed_value = int(seq.generate_state(1, np.uint64)[0] >> np.uint64(1))
-        rng = np.random.default_rng(seq)
-        drawn_robot = int(rng.integers(cfg.num_robots))
-        robot = drawn_robot if robot is None else robot
-        n = int(rng.integers(cfg.num_objects[0], cfg.num_objects[1] + 1))
-        scene = sample_scene(rng, cfg.family, n, robot,
-                             pusher_near_object_prob=PUSHER_NEAR_OBJECT_PROB)
-        obs, info = env.reset(seed=seed_value, options={"scene": scene})
-        policy = RandomPusher(rng, speed=cfg.speed)
-        images = [obs["image"]]
-        states = [obs["state"]]
-        poses = [info["object_poses"]]
-        actions = []
-        ok = True
-        for _ in range(cfg.steps):
-            action = policy.action(env)
-            obs, _, _, truncated, info = env.step(action)
-            if truncated:
-                ok = False
-                break
-            actions.append(action)
-            images.append(obs["image"])
-            states.append(obs["state"])
-            poses.append(info["object_poses"])
-        if ok:
-            poses_arr = np.stack(poses)
-            moved = np.array([moved_objects(poses_arr[t], poses_arr[t + 1]).any()
-                              for t in range(cfg.steps)])
-            return {"images": np.stack(images), "actions": np.stack(actions),
-                    "states": np.stack(states), "robot": robot, "seed": seed_value,
-                    "object_poses": poses_arr, "moved": moved, "scene": scene}
-    raise RuntimeError(f"episode {index}: an object left the table in {MAX_ATTEMPTS} attempts")
 
 
 def _pack_shard(cfg: CollectConfig, episodes: list[dict[str, Any]], indices: range

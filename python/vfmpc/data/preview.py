@@ -25,7 +25,7 @@ def contact_sheet(seed: int = 0, image_size: int = 64, num_objects: tuple[int, i
                   robots: tuple[int, ...] = ROBOTS, frames: tuple[int, ...] = FRAMES
                   ) -> np.ndarray:
     """uint8 [H, W, 3]: one row per (family, robot); the columns are frames of one episode."""
-    from vfmpc.data.collect import CollectConfig, make_env, run_episode
+    from vfmpc.data.episodes import CollectConfig, make_env, run_episode
 
     rows = []
     for family in ("train", "novel"):

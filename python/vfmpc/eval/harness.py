@@ -6,10 +6,9 @@ Every episode of every method is also tracked by an independent DIS ``FlowTracke
 "measurement" tracker), so the table shows the flow-estimated final distance and the tracking
 error against ground truth for all methods, whatever the controller itself uses.
 
-Methods: ``initial``, ``random``, ``move_to_goal``, ``servo``, ``visual_mpc``, ``oracle_mpc``.
-A method may carry options in brackets to compare variants in one table, e.g.
-``visual_mpc[cost=distance]``, ``visual_mpc[goal_sigma=1.0;tracker=oracle]``; options:
-``cost``, ``goal_sigma``, ``tracker`` and the ``CEMSchedule`` fields.
+The methods and their options are ``vfmpc.eval.methods``; one episode and its metrics are
+``vfmpc.eval.episode``. This module runs every (method, task, repeat) episode
+(``evaluate``), resumes an interrupted run from its partial file, and holds the CLI.
 """
 from __future__ import annotations
 
@@ -20,323 +19,20 @@ import os
 import re
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from vfmpc.control.controller import CEMSchedule, Controller, PlanRecord
-from vfmpc.control.tracking import FlowTracker, ground_truth_pixels, make_tracker
-from vfmpc.eval.tasks import BUILTIN_SUITES, Task, TaskSuite, load_tasks
+from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
+from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
+from vfmpc.eval.tasks import BUILTIN_SUITES, TaskSuite, load_tasks
 
-__all__ = [
-    "METHODS",
-    "MethodSpec",
-    "EvalConfig",
-    "parse_methods",
-    "run_episode",
-    "evaluate",
-    "add_arguments",
-    "run",
-]
-
-METHODS = ("initial", "random", "move_to_goal", "servo", "visual_mpc", "oracle_mpc")
-_TRACKED = ("servo", "visual_mpc")
-_INT_OPTIONS = {n for n in CEMSchedule.__dataclass_fields__ if CEMSchedule.__dataclass_fields__[n].type == "int"}
-_BOOL_OPTIONS = {"tie_actions", "warm_start", "still_candidate"}
-_FLOAT_OPTIONS = {"goal_sigma", "eps", "keep_elites", "action_limit", "neighbourhood"}
-_METHOD_OPTIONS = {
-    "visual_mpc": {"cost", "goal_sigma", "tracker", "eps", "keep_elites", "action_limit", "step_weights",
-                   "neighbourhood"} | _INT_OPTIONS | _BOOL_OPTIONS,
-    "oracle_mpc": {"keep_elites", "action_limit"} | _INT_OPTIONS | _BOOL_OPTIONS,
-    "servo": {"tracker"},
-}
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """A method and its options; ``label`` (the spec as written) names it in the report."""
-
-    kind: str
-    options: tuple[tuple[str, Any], ...] = ()
-
-    @property
-    def label(self) -> str:
-        if not self.options:
-            return self.kind
-        return f"{self.kind}[{';'.join(f'{k}={_format_option(v)}' for k, v in self.options)}]"
-
-
-def _format_option(value: Any) -> str:
-    """An option value as the method spec writes it (lists ':'-separated)."""
-    if isinstance(value, tuple):
-        return ":".join(f"{v:g}" for v in value)
-    return str(value)
-
-
-def _parse_option(kind: str, key: str, value: str) -> Any:
-    allowed = _METHOD_OPTIONS.get(kind, set())
-    if key not in allowed:
-        raise ValueError(
-            f"methods: {kind} has no option {key!r}"
-            + (f" (options: {', '.join(sorted(allowed))})" if allowed else " (it takes no options)")
-        )
-    try:
-        if key in _INT_OPTIONS:
-            return int(value)
-        if key in _BOOL_OPTIONS:
-            if value.lower() not in ("true", "false", "1", "0"):
-                raise ValueError
-            return value.lower() in ("true", "1")
-        if key in _FLOAT_OPTIONS:
-            return float(value)
-        if key == "step_weights":  # one weight per horizon step, ':'-separated: 0.5:0.5:1
-            return tuple(float(v) for v in value.split(":"))
-    except ValueError:
-        raise ValueError(f"methods: {kind}[{key}={value}]: bad value") from None
-    if key == "cost" and value not in ("logprob", "distance"):
-        raise ValueError(f"methods: {kind}[cost={value}]: expected logprob or distance")
-    if key == "tracker" and value not in ("flow", "oracle"):
-        raise ValueError(f"methods: {kind}[tracker={value}]: expected flow or oracle")
-    return value
-
-
-def parse_methods(text: str | Sequence[str]) -> list[MethodSpec]:
-    """``"initial,visual_mpc[cost=distance;goal_sigma=1]"`` → method specs."""
-    items = list(text) if not isinstance(text, str) else re.findall(r"[^,\[\]]+(?:\[[^\]]*\])?", text)
-    specs: list[MethodSpec] = []
-    for item in (i.strip() for i in items):
-        if not item:
-            continue
-        match = re.fullmatch(r"([a-z_]+)(?:\[([^\]]*)\])?", item)
-        if not match or match.group(1) not in METHODS:
-            raise ValueError(f"methods: unknown method {item!r}; choose from {', '.join(METHODS)}")
-        kind, body = match.group(1), match.group(2)
-        options = []
-        for pair in filter(None, (body or "").split(";")):
-            if "=" not in pair:
-                raise ValueError(f"methods: {item!r}: options are key=value separated by ';'")
-            key, value = (s.strip() for s in pair.split("=", 1))
-            options.append((key, _parse_option(kind, key, value)))
-        spec = MethodSpec(kind, tuple(options))
-        schedule = {k: v for k, v in options if k in CEMSchedule.__dataclass_fields__}
-        if schedule:  # the schedule checks its own bounds (keep_elites=2, replan_samples=0)
-            try:
-                CEMSchedule(**schedule)
-            except ValueError as err:
-                raise ValueError(f"methods: {spec.label}: {err}") from None
-        specs.append(spec)
-    if not specs:
-        raise ValueError("methods: no method given")
-    labels = [s.label for s in specs]
-    if len(set(labels)) != len(labels):
-        raise ValueError(f"methods: duplicate method in {labels}")
-    return specs
-
-
-@dataclass
-class EvalConfig:
-    """Settings of one evaluation (the defaults of visual MPC's options, the tracking)."""
-
-    cost: str = "logprob"
-    goal_sigma: float = 0.0
-    tracker: str = "flow"
-    track_size: int = 256
-    gif_size: int = 192
-    steps: int | None = None  # overrides every task's episode length
+__all__ = ["evaluate", "evaluate_suite", "write_json_atomic", "add_arguments", "run"]
 
 
 def _seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
-
-
-def make_controller(spec: MethodSpec, task: Task, predictor: Any, config: EvalConfig, seed: int) -> Controller:
-    from vfmpc.control import DoNothing, MoveToGoal, OracleMPC, RandomPolicy, Servo, VisualMPC
-
-    options = dict(spec.options)
-    schedule_fields = {k: options.pop(k) for k in list(options) if k in CEMSchedule.__dataclass_fields__}
-    schedule = CEMSchedule(**schedule_fields)
-    options.pop("tracker", None)
-    if spec.kind == "initial":
-        return DoNothing()
-    if spec.kind == "random":
-        return RandomPolicy(seed=seed)
-    if spec.kind == "move_to_goal":
-        return MoveToGoal()
-    if spec.kind == "servo":
-        return Servo()
-    if spec.kind == "oracle_mpc":
-        return OracleMPC(task.designated, action_dim=2, schedule=schedule, seed=seed)
-    if spec.kind == "visual_mpc":
-        if predictor is None:
-            raise ValueError("checkpoint: visual_mpc needs a video prediction model")
-        # Options the method spec leaves out keep VisualMPC's own defaults.
-        passed = {k: options[k] for k in ("eps", "step_weights", "neighbourhood") if k in options}
-        return VisualMPC(
-            predictor,
-            cost=options.get("cost", config.cost),
-            goal_sigma=options.get("goal_sigma", config.goal_sigma),
-            schedule=schedule,
-            seed=seed,
-            **passed,
-        )
-    raise ValueError(f"methods: unknown method {spec.kind!r}")
-
-
-def _signed_angle(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle (degrees) that turns image vector ``a`` onto ``b`` (row, col coordinates)."""
-    cross = a[1] * b[0] - a[0] * b[1]
-    return float(np.degrees(np.arctan2(cross, float(a @ b))))
-
-
-def _along_across(start: np.ndarray, goals: np.ndarray, final: np.ndarray) -> dict[str, list[float]]:
-    """Per designated pixel, the final error split along the start-to-goal direction (+: past
-    the goal) and across it (signed, px): overshoot or a sideways slide."""
-    along, across = [], []
-    for s, g, f in zip(start, goals, final):
-        length = float(np.linalg.norm(g - s))
-        if length < 1e-9:
-            continue
-        u = (g - s) / length
-        e = f - g
-        along.append(float(e @ u))
-        across.append(float(e[1] * u[0] - e[0] * u[1]))
-    if not along:
-        return {}
-    return {"final_along": along, "final_across": across}
-
-
-@dataclass
-class EpisodeTrace:
-    """Everything recorded along one episode (kept only when GIFs are written)."""
-
-    frames: list[np.ndarray] = field(default_factory=list)  # uint8 [gif, gif, 3]
-    truth: list[np.ndarray] = field(default_factory=list)  # [P, 2] task pixels
-    tracked: list[np.ndarray] = field(default_factory=list)
-    plans: list[PlanRecord] = field(default_factory=list)
-    goals: np.ndarray | None = None  # [P, 2]
-
-
-def run_episode(
-    env: Any,
-    suite: TaskSuite,
-    task: Task,
-    spec: MethodSpec,
-    controller: Controller,
-    config: EvalConfig,
-    trace: EpisodeTrace | None = None,
-) -> dict[str, Any]:
-    """One closed-loop episode; returns the per-episode record of the report."""
-    size = suite.image_size
-    obs, info = env.reset(seed=task.seed, options={"scene": task.scene()})
-    start, goals = task.resolve(env, size)
-    tracker_kind = dict(spec.options).get("tracker", config.tracker)
-    tracker = None
-    if controller.uses_tracker:
-        tracker = make_tracker(tracker_kind, size, task.designated, size=config.track_size)
-    measure = FlowTracker(size, size=config.track_size)
-    measure.reset(env, obs, start)
-    yaw0 = np.asarray(info["object_poses"], np.float64)[:, 2].copy()
-    controller.reset(env, obs, start, goals, tracker)
-    steps = config.steps or task.steps
-    if trace is not None:
-        trace.goals = goals.copy()
-        trace.frames.append(env.render_camera(config.gif_size))
-        trace.truth.append(start.copy())
-        trace.tracked.append(start.copy())
-    truth, tracked = start, start
-    errors: list[float] = []
-    actions: list[list[float]] = []
-    distances = [float(np.linalg.norm(start - goals, axis=1).mean())]
-    truncated = False
-    tic = time.perf_counter()
-    try:
-        for _ in range(steps):
-            action = controller.act(env, obs)
-            actions.append([round(float(a), 6) for a in action])
-            obs, _, terminated, truncated, info = env.step(action)
-            truth = ground_truth_pixels(env, task.designated, size)
-            tracked = measure.update(measure.capture(env, obs))
-            errors.append(float(np.linalg.norm(tracked - truth, axis=1).max()))
-            distances.append(float(np.linalg.norm(truth - goals, axis=1).mean()))
-            if trace is not None:
-                trace.frames.append(env.render_camera(config.gif_size))
-                trace.truth.append(truth.copy())
-                trace.tracked.append(tracked.copy())
-            if terminated or truncated:
-                break
-    finally:
-        controller.close()
-    wall = time.perf_counter() - tic
-    if trace is not None:
-        trace.plans = list(controller.plans)
-    record: dict[str, Any] = {
-        "task": task.name,
-        "initial": distances[0],
-        "final": distances[-1],
-        "final_flow": float(np.linalg.norm(tracked - goals, axis=1).mean()),
-        "tracking_error_final": float(np.linalg.norm(tracked - truth, axis=1).mean()),
-        "tracking_error_max": max(errors) if errors else 0.0,
-        "tracking_error_per_step": errors,
-        "actions": actions,
-        "distance_per_step": distances,
-        "steps": len(distances) - 1,
-        **_along_across(start, goals, truth),
-        "truncated": bool(truncated),
-        "wall_s": wall,
-        "timings": controller.timings,
-    }
-    if len(task.designated) >= 2:
-        v0, vg, vt = start[1] - start[0], goals[1] - goals[0], truth[1] - truth[0]
-        commanded = _signed_angle(v0, vg)
-        achieved = _signed_angle(v0, vt)
-        yaw = np.asarray(info["object_poses"], np.float64)[:, 2]
-        obj = task.designated[0].object
-        record.update(
-            commanded_rotation_deg=commanded,
-            achieved_rotation_deg=achieved,
-            angle_error_initial_deg=abs(commanded),
-            angle_error_final_deg=abs(_signed_angle(vt, vg)),
-            # The commanded way: the same sign and at least 2 degrees (above tracking noise).
-            right_way=bool(np.sign(achieved) == np.sign(commanded) and abs(achieved) >= 2.0),
-            object_yaw_change_deg=float(np.degrees(np.angle(np.exp(1j * (yaw[obj] - yaw0[obj]))))),
-        )
-    return record
-
-
-class CachedCameraEnv:
-    """The environment with camera reads cached until the simulation changes: the
-    controller's tracker and the evaluation's measurement tracker read the same frame, so it
-    is rendered once."""
-
-    def __init__(self, env: Any):
-        self._env = env
-        self._frames: dict[Any, np.ndarray] = {}
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._env, name)
-
-    def render_camera(self, size: int | None = None) -> np.ndarray:
-        if size not in self._frames:
-            self._frames[size] = self._env.render_camera(size)
-        return self._frames[size].copy()
-
-    def _changed(self, method: str, *args: Any, **kwargs: Any) -> Any:
-        self._frames.clear()
-        return getattr(self._env, method)(*args, **kwargs)
-
-    def reset(self, *args: Any, **kwargs: Any) -> Any:
-        return self._changed("reset", *args, **kwargs)
-
-    def step(self, action: Any) -> Any:
-        return self._changed("step", action)
-
-    def advance(self, action: Any) -> Any:
-        return self._changed("advance", action)
-
-    def set_sim_state(self, state: Any) -> None:
-        self._changed("set_sim_state", state)
 
 
 def _config_key(suite: TaskSuite, config: EvalConfig, checkpoint: str, seed: int) -> str:
@@ -416,7 +112,8 @@ def evaluate(
                 continue
             controller = make_controller(spec, task, predictor, config, _seed(seed, ti, repeat, METHODS.index(spec.kind)))
             trace = EpisodeTrace() if gif_dir else None
-            record = run_episode(env, suite, task, spec, controller, config, trace)
+            tracker = dict(spec.options).get("tracker")
+            record = run_episode(env, suite, task, controller, config, tracker, trace)
             record["repeat"] = repeat
             results[spec.label].append(record)
             if trace is not None:
@@ -434,6 +131,58 @@ def evaluate(
         bar.close()
         env.close()
     return results
+
+
+def evaluate_suite(
+    suite: TaskSuite,
+    methods: Sequence[MethodSpec],
+    checkpoint: str = "default",
+    *,
+    repeats: int = 1,
+    seed: int = 0,
+    config: EvalConfig | None = None,
+    gif_dir: str | Path | None = None,
+    json_path: str | Path | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    on_episode: Callable[[str, dict, EpisodeTrace | None], None] | None = None,
+) -> dict[str, Any]:
+    """The run behind ``vfmpc eval`` and ``vfmpc demo``: loads ``checkpoint`` if a method needs
+    the model, runs ``evaluate`` and returns the report's summary. With ``json_path`` the
+    episodes go to ``<json_path minus suffix>.partial.jsonl`` as they finish (a rerun resumes
+    from them unless ``resume`` is false), and the summary is written to ``json_path``."""
+    from vfmpc.eval.report import summarize
+
+    config = config or EvalConfig()
+    predictor = None
+    if any(m.kind == "visual_mpc" for m in methods):
+        from vfmpc.model import load_predictor
+
+        predictor = load_predictor(checkpoint)
+    partial = Path(json_path).with_suffix(".partial.jsonl") if json_path else None
+    if partial is not None and not resume:
+        partial.unlink(missing_ok=True)
+    start = time.perf_counter()
+    results = evaluate(
+        suite,
+        methods,
+        predictor,
+        repeats=repeats,
+        seed=seed,
+        config=config,
+        gif_dir=gif_dir,
+        partial_path=partial,
+        checkpoint_name=str(checkpoint),
+        progress=progress,
+        on_episode=on_episode,
+    )
+    summary = summarize(results, suite=suite.name, config=config.__dict__, checkpoint=str(checkpoint))
+    summary["seed"], summary["repeats"] = seed, repeats
+    summary["wall_s"] = time.perf_counter() - start
+    if json_path:
+        write_json_atomic(json_path, summary)
+        partial.unlink(missing_ok=True)
+    return summary
 
 
 def _safe_name(label: str) -> str:
@@ -543,7 +292,7 @@ def _compare_only(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vfmpc.eval.report import format_report, summarize
+    from vfmpc.eval.report import format_report
 
     if args.report and args.compare:
         print("vfmpc eval: error: --report and --compare cannot be combined", file=sys.stderr)
@@ -577,36 +326,20 @@ def run(args: argparse.Namespace) -> int:
     config = EvalConfig(
         cost=args.cost, goal_sigma=args.goal_sigma, tracker=args.tracker, track_size=args.track_size, steps=args.steps
     )
-    predictor = None
-    if any(m.kind == "visual_mpc" for m in methods):
-        from vfmpc.model import load_predictor
-
-        predictor = load_predictor(args.checkpoint)
-    partial = None
-    if args.json:
-        partial = Path(args.json).with_suffix(".partial.jsonl")
-        if args.no_resume and partial.exists():
-            partial.unlink()
-    results = evaluate(
+    summary = evaluate_suite(
         suite,
         methods,
-        predictor,
+        args.checkpoint,
         repeats=args.repeats,
         seed=args.seed,
         config=config,
         gif_dir=args.gif,
-        partial_path=partial,
-        checkpoint_name=str(args.checkpoint),
+        json_path=args.json,
+        resume=not args.no_resume,
         progress=not args.quiet,
     )
-    summary = summarize(results, suite=suite.name, config=config.__dict__, checkpoint=str(args.checkpoint))
-    summary["seed"] = args.seed
-    summary["repeats"] = args.repeats
     print(format_report(summary))
     if args.json:
-        write_json_atomic(args.json, summary)
-        if partial is not None and partial.exists():
-            partial.unlink()
         print(f"results: {args.json}")
     if args.gif:
         print(f"GIFs: {args.gif}/<method>/<task>_r<repeat>.gif")

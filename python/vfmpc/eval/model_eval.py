@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader, Subset
 from vfmpc.model.cdna import CDNA, CONTEXT_FRAMES
 from vfmpc.model.checkpoint import load_model
 from vfmpc.model.metrics import score_rollout
-from vfmpc.model.predictor import choose_device, configure_threads
+from vfmpc.model.predictor import choose_device, configure_threads, load_predictor
 
 DEFAULT_HORIZONS = (3, 8)
 GIF_SCALE = 3  # nearest-neighbour upscaling so 64×64 frames are visible
@@ -167,11 +167,10 @@ def _write_json(path: str, result: dict[str, Any]) -> None:
 
 
 def _run_motion(args: argparse.Namespace, horizon: int) -> int:
-    # The closed-loop side (simulator, servo) lives in vfmpc.eval; imported only here.
+    # The simulator side (servo rollouts) is imported only when --tasks asks for it.
     from vfmpc.eval.motion import (format_motion_table, format_ranking_table, motion_sheet, record_rollouts,
                                    score_motion, score_ranking)
     from vfmpc.eval.tasks import load_tasks
-    from vfmpc.model.predictor import load_predictor
 
     checkpoints = [c.strip() for c in str(args.checkpoint).split(",") if c.strip()]
     if not checkpoints:
