@@ -13,7 +13,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-__all__ = ["draw_markers", "heatmap", "zoomed_heatmap", "episode_frames", "write_episode_gif", "contact_sheet", "write_gif"]
+__all__ = ["draw_markers", "heatmap", "zoomed_heatmap", "episode_frames", "plan_panels", "write_episode_gif", "contact_sheet", "write_gif"]
 
 RED = (230, 30, 30)
 GREEN = (40, 210, 60)
@@ -131,22 +131,40 @@ def episode_frames(trace: Any, image_size: int, goals: np.ndarray | None = None,
     for t, frame in enumerate(trace.frames):
         camera = draw_markers(_upscale(frame, panel), image_size, trace.truth[t], goals, trace.tracked[t])
         panels = [_label(camera, f"t={t}")]
-        plan = plans.get(t)
-        for h in range(horizon):
-            if plan is not None and plan.predicted_images is not None:
-                image = draw_markers(_upscale(plan.predicted_images[h], panel), image_size, goals=goals)
-            else:
-                image = np.zeros((panel, panel, 3), np.uint8)
-            panels.append(_label(image, f"pred t+{h + 1}"))
-        if has_heat:
-            if plan is not None and plan.probability is not None:
-                back = plan.predicted_images[-1] if plan.predicted_images is not None else frame
-                image = zoomed_heatmap(plan.probability, back, image_size, plan.pixels, goals, panel)
-            else:
-                image = np.zeros((panel, panel, 3), np.uint8)
-            panels.append(_label(image, "P(pixel), t+H, zoom"))
+        panels += plan_panels(plans.get(t), frame, image_size, goals, panel, horizon, has_heat)
         frames.append(np.hstack(panels))
     return frames
+
+
+def plan_panels(
+    plan: Any,
+    frame: np.ndarray,
+    image_size: int,
+    goals: np.ndarray | None,
+    panel: int = 128,
+    horizon: int | None = None,
+    heat: bool | None = None,
+) -> list[np.ndarray]:
+    """The labelled panels of one step's plan (a ``PlanRecord`` or None): its ``horizon``
+    predicted frames with the goals, then (``heat``) the zoomed probability map of the pixels
+    after H steps; black panels where the plan lacks them. ``horizon`` and ``heat`` default to
+    what the plan has."""
+    has_images = plan is not None and plan.predicted_images is not None
+    has_map = plan is not None and plan.probability is not None
+    horizon = (len(plan.predicted_images) if has_images else 0) if horizon is None else horizon
+    heat = has_map if heat is None else heat
+    blank = np.zeros((panel, panel, 3), np.uint8)
+    panels = []
+    for h in range(horizon):
+        image = draw_markers(_upscale(plan.predicted_images[h], panel), image_size, goals=goals) if has_images else blank
+        panels.append(_label(image, f"pred t+{h + 1}"))
+    if heat:
+        image = blank
+        if has_map:
+            back = plan.predicted_images[-1] if has_images else frame
+            image = zoomed_heatmap(plan.probability, back, image_size, plan.pixels, goals, panel)
+        panels.append(_label(image, "P(pixel), t+H, zoom"))
+    return panels
 
 
 def write_gif(path: str | Path, frames: Sequence[np.ndarray], fps: float = 4.0) -> None:
