@@ -10,7 +10,7 @@ PY_LIBDIR := $(shell python3 -c "import sysconfig; print(sysconfig.get_config_va
 export LD_LIBRARY_PATH := $(PY_LIBDIR):$(LD_LIBRARY_PATH)
 export PYO3_PYTHON := $(abspath $(PY))
 
-.PHONY: setup build test test-rust test-py demo bench clean
+.PHONY: setup build browser-deps test test-rust test-py demo serve bench clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -33,13 +33,23 @@ setup: build
 test-rust: $(STAMP)
 	cargo test --release
 
-test-py: build
+# The browser test drives Debian's Chromium; install it once where we may (CI runs as root).
+browser-deps:
+	@if command -v chromium >/dev/null && command -v chromedriver >/dev/null; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver; \
+	else echo "make: chromium and chromium-driver are missing (as root: apt-get install chromium chromium-driver); the browser test will fail" >&2; fi
+
+test-py: build browser-deps
 	$(PY) -m pytest
 
 test: build test-rust test-py
 
 demo: build
 	$(VENV)/bin/vfmpc demo
+
+serve: build
+	$(VENV)/bin/vfmpc serve --open
 
 bench: build
 	cargo bench
