@@ -1,6 +1,6 @@
 """The import graph of ``python/vfmpc`` (read with ``ast``, function-level imports included):
 no cycle, and every module imports only from its own layer or the layers below it, in the
-order docs/ARCHITECTURE.md gives: base -> sim -> data -> model -> control -> eval -> cli/demo."""
+order docs/ARCHITECTURE.md gives: base -> sim -> data -> model -> control -> eval -> cli/demo/serve."""
 from __future__ import annotations
 
 import ast
@@ -21,6 +21,7 @@ LAYERS = {
     "vfmpc.eval": 5,
     "vfmpc.cli": 6,
     "vfmpc.demo": 6,
+    "vfmpc.serve": 6,
 }
 # Modules of the package root that are shared helpers, not entry points (layer 0).
 BASE_MODULES = {"vfmpc", "vfmpc._core", "vfmpc.viz", "vfmpc.files", "vfmpc.fields"}

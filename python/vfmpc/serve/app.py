@@ -24,7 +24,7 @@ from starlette.responses import FileResponse, JSONResponse, Response
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from vfmpc.eval.harness import METHODS
+from vfmpc.eval.methods import METHODS
 from vfmpc.eval.tasks import TaskSuite
 from vfmpc.serve.episodes import (
     MAX_STEPS,

@@ -47,7 +47,7 @@ def start_server(*args: str, timeout: float = 120.0) -> tuple[subprocess.Popen, 
     raise RuntimeError("vfmpc serve did not print its URL:\n" + "".join(seen))
 
 
-def chromium(width: int = 1500, height: int = 1050) -> Any:
+def chromium(width: int = 1500, height: int = 1120) -> Any:
     """A headless Chromium through the system's chromedriver."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
@@ -143,7 +143,7 @@ def save_screenshot(driver: Any, path: str | Path, width: int | None = None, col
     if width is not None and image.width > width:
         image = image.resize((width, round(image.height * width / image.width)), Image.LANCZOS)
     if colours:
-        image = image.quantize(colours, method=Image.Quantize.MEDIANCUT)
+        image = image.quantize(colours, method=Image.Quantize.FASTOCTREE)  # keeps the small markers red and green
     image.save(path, optimize=True)
     return path
 
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--method", default="visual_mpc")
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--width", type=int, default=1100, help="shrink the screenshot to this width")
-    parser.add_argument("--colours", type=int, default=128, help="palette size (0: full colour)")
+    parser.add_argument("--colours", type=int, default=256, help="palette size (0: full colour)")
     args = parser.parse_args(argv)
     proc, url = start_server()
     driver = None

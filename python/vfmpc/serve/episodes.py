@@ -21,16 +21,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from vfmpc.eval.harness import (
-    METHODS,
-    CachedCameraEnv,
-    EpisodeTrace,
-    EvalConfig,
-    MethodSpec,
-    make_controller,
-    parse_methods,
-    run_episode,
-)
+from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
+from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
 from vfmpc.eval.tasks import Task, TaskSuite
 from vfmpc.serve.scenes import BadInput, check_pixels
 
@@ -397,7 +389,8 @@ class EpisodeRunner:
                 self._env = PushEnv(image_size=self.image_size)
             env = _WatchedEnv(CachedCameraEnv(self._env), episode)
             suite = TaskSuite("serve", self.image_size, (episode.task,))
-            record = run_episode(env, suite, episode.task, episode.spec, episode.controller, self.config, episode.trace)
+            tracker = dict(episode.spec.options).get("tracker")
+            record = run_episode(env, suite, episode.task, episode.controller, self.config, tracker, episode.trace)
             record["method"] = episode.spec.label
             episode.record = record
             episode.status = "done"
