@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vfmpc import propagate_cdna
-from vfmpc.control import CEMSchedule, VisualMPC
+from vfmpc.control import CEMSchedule, VisualMPC, VisualMPCOptions
 
 SIZE = 32
 GAIN = 1.5  # pixels per step at |action| = 1 (kernel radius 2 covers it)
@@ -128,7 +128,7 @@ def test_first_plan_lands_the_pixel_on_the_goal(cost, goal_sigma, offset):
     predictor = ShiftPredictor()
     world = ShiftWorld(start[0])
     # Full-range actions: the farthest goals need 4 px in three tied steps of GAIN px.
-    mpc = VisualMPC(predictor, cost=cost, goal_sigma=goal_sigma, seed=3, action_limit=1.0)
+    mpc = VisualMPC(predictor, VisualMPCOptions(cost=cost, goal_sigma=goal_sigma), CEMSchedule(action_limit=1.0), seed=3)
     mpc.reset(None, world.observe(), start, goal, WorldTracker(world))
     action = mpc.act(None, world.observe())
     plan = mpc.plans[0]
@@ -151,7 +151,8 @@ def test_closed_loop_reaches_the_goal_and_replans_with_the_paper_schedule(cost):
     goal = np.array([[17.5, 15.0]])
     predictor = ShiftPredictor()
     world = ShiftWorld(start[0])
-    mpc = VisualMPC(predictor, cost=cost, goal_sigma=0.5 if cost == "logprob" else 0.0, seed=11, action_limit=1.0)
+    mpc = VisualMPC(predictor, VisualMPCOptions(cost=cost, goal_sigma=0.5 if cost == "logprob" else 0.0),
+                    CEMSchedule(action_limit=1.0), seed=11)
     obs = world.observe()
     mpc.reset(None, obs, start, goal, WorldTracker(world))
     for _ in range(8):
@@ -168,7 +169,8 @@ def test_closed_loop_reaches_the_goal_and_replans_with_the_paper_schedule(cost):
 
 def test_settings_are_overridable_and_validated():
     predictor = ShiftPredictor()
-    mpc = VisualMPC(predictor, horizon=2, first_samples=30, first_iterations=2, replan_samples=12, elites=6)
+    mpc = VisualMPC(predictor, schedule=CEMSchedule(horizon=2, first_samples=30, first_iterations=2, replan_samples=12,
+                                                elites=6))
     assert mpc.schedule == CEMSchedule(horizon=2, first_samples=30, first_iterations=2, replan_samples=12, elites=6)
     world = ShiftWorld([16.0, 16.0])
     mpc.reset(None, world.observe(), np.array([[16.0, 16.0]]), np.array([[18.0, 16.0]]), WorldTracker(world))
@@ -177,19 +179,33 @@ def test_settings_are_overridable_and_validated():
     assert predictor.calls == [30, 30, 12]
     assert mpc.plans[0].actions.shape == (2, 2)
     with pytest.raises(ValueError, match="cost"):
-        VisualMPC(predictor, cost="hinge")
+        VisualMPCOptions(cost="hinge")
     with pytest.raises(ValueError, match="goal_sigma"):
-        VisualMPC(predictor, goal_sigma=-1.0)
+        VisualMPCOptions(goal_sigma=-1.0)
     with pytest.raises(ValueError, match="goal_sigma"):
-        VisualMPC(predictor, cost="distance", goal_sigma=1.0)
+        VisualMPCOptions(cost="distance", goal_sigma=1.0)
     with pytest.raises(TypeError, match="horizn"):
         VisualMPC(predictor, horizn=3)
+    with pytest.raises(TypeError, match="options"):
+        VisualMPC(predictor, {"cost": "distance"})
     with pytest.raises(ValueError, match="elites"):
-        VisualMPC(predictor, elites=30)
+        VisualMPC(predictor, schedule=CEMSchedule(elites=30))
     with pytest.raises(ValueError, match="tracker"):
         VisualMPC(predictor).reset(None, world.observe(), np.zeros((1, 2)), np.zeros((1, 2)), None)
     with pytest.raises(ValueError, match="pixels/goals"):
         VisualMPC(predictor).reset(None, world.observe(), np.zeros((1, 2)), np.zeros((2, 2)), WorldTracker(world))
+
+
+def test_without_record_the_plans_keep_no_pictures():
+    start, goal = np.array([[16.0, 16.0]]), np.array([[18.0, 17.0]])
+    predictor = ShiftPredictor()
+    world = ShiftWorld(start[0])
+    mpc = VisualMPC(predictor, record=False, seed=3)
+    mpc.reset(None, world.observe(), start, goal, WorldTracker(world))
+    action = mpc.act(None, world.observe())
+    (plan,) = mpc.plans
+    assert plan.predicted_images is None and plan.probability is None
+    assert np.array_equal(action, plan.actions[0]) and np.isfinite(plan.score)
 
 
 def test_still_candidate_holds_a_pixel_that_is_on_its_goal():
@@ -198,7 +214,7 @@ def test_still_candidate_holds_a_pixel_that_is_on_its_goal():
     start = np.array([[16.0, 16.0]])
     predictor = ShiftPredictor()
     world = ShiftWorld(start[0])
-    mpc = VisualMPC(predictor, cost="logprob", still_candidate=True, seed=2)
+    mpc = VisualMPC(predictor, schedule=CEMSchedule(still_candidate=True), seed=2)
     mpc.reset(None, world.observe(), start, start.copy(), WorldTracker(world))
     action = mpc.act(None, world.observe())
     assert not np.any(action)
@@ -221,7 +237,7 @@ def test_action_limit_bounds_every_sample_and_the_loop_still_arrives(cost):
 
     predictor.predict_flows = recording
     world = ShiftWorld(start[0])
-    mpc = VisualMPC(predictor, cost=cost, goal_sigma=0.5 if cost == "logprob" else 0.0, seed=5)
+    mpc = VisualMPC(predictor, VisualMPCOptions(cost=cost, goal_sigma=0.5 if cost == "logprob" else 0.0), seed=5)
     assert mpc.schedule.action_limit == 0.5
     obs = world.observe()
     mpc.reset(None, obs, start, goal, WorldTracker(world))
@@ -242,10 +258,10 @@ def test_action_limit_and_step_weights_are_validated():
     predictor = ShiftPredictor()
     for bad in (0.0, -0.5, 1.5, float("nan")):
         with pytest.raises(ValueError, match="action_limit"):
-            VisualMPC(predictor, action_limit=bad)
+            VisualMPC(predictor, schedule=CEMSchedule(action_limit=bad))
     with pytest.raises(ValueError, match="step_weights"):
-        VisualMPC(predictor, step_weights=[1.0, 1.0])
-    assert VisualMPC(predictor, action_limit=1.0).planner.high == [1.0, 1.0]
+        VisualMPC(predictor, VisualMPCOptions(step_weights=[1.0, 1.0]))
+    assert VisualMPC(predictor, schedule=CEMSchedule(action_limit=1.0)).planner.high == [1.0, 1.0]
 
 
 def test_neighbourhood_scores_the_mean_over_five_points_per_pixel():
@@ -257,7 +273,7 @@ def test_neighbourhood_scores_the_mean_over_five_points_per_pixel():
     goal = start + np.array([[2.0, -1.0], [1.0, 2.0]])
     predictor = ShiftPredictor()
     world = ShiftWorld(start[0])
-    mpc = VisualMPC(predictor, neighbourhood=2.0, seed=1)
+    mpc = VisualMPC(predictor, VisualMPCOptions(neighbourhood=2.0), seed=1)
     assert VisualMPC(predictor).neighbourhood == 2.0  # the default
     obs = world.observe()
     mpc.reset(None, obs, start, goal, WorldTracker(world))
@@ -273,4 +289,4 @@ def test_neighbourhood_scores_the_mean_over_five_points_per_pixel():
     np.testing.assert_allclose(got, want, rtol=1e-12)
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="neighbourhood"):
-            VisualMPC(predictor, neighbourhood=bad)
+            VisualMPCOptions(neighbourhood=bad)

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from vfmpc.control import CEMSchedule, VisualMPCOptions
 from vfmpc.eval import harness
 from vfmpc.eval.episode import EvalConfig, along_across
 from vfmpc.eval.harness import evaluate
@@ -117,18 +118,29 @@ def test_repeats_are_reproducible_and_differ_by_seed():
 
 
 def test_method_specs_parse_and_fail_clearly():
-    specs = parse_methods("initial,visual_mpc[cost=distance;goal_sigma=1.5],visual_mpc,servo[tracker=oracle]")
+    specs = parse_methods("initial,visual_mpc[cost=distance;neighbourhood=1.5],visual_mpc,servo[tracker=oracle]")
     assert [s.label for s in specs] == [
-        "initial", "visual_mpc[cost=distance;goal_sigma=1.5]", "visual_mpc", "servo[tracker=oracle]",
+        "initial", "visual_mpc[cost=distance;neighbourhood=1.5]", "visual_mpc", "servo[tracker=oracle]",
     ]
-    assert dict(specs[1].options) == {"cost": "distance", "goal_sigma": 1.5}
+    assert specs[1].visual == VisualMPCOptions(cost="distance", neighbourhood=1.5)
+    assert specs[2].visual == VisualMPCOptions() and specs[2].schedule == CEMSchedule()
+    assert specs[3].tracker == "oracle" and specs[0].tracker == "flow"
     tuned = parse_methods("visual_mpc[action_limit=0.4;step_weights=0.5:0.5:1],oracle_mpc[action_limit=1]")
-    assert dict(tuned[0].options) == {"action_limit": 0.4, "step_weights": (0.5, 0.5, 1.0)}
+    assert tuned[0].schedule == CEMSchedule(action_limit=0.4)
+    assert tuned[0].visual.step_weights == (0.5, 0.5, 1.0)
     assert tuned[0].label == "visual_mpc[action_limit=0.4;step_weights=0.5:0.5:1]"
-    assert dict(tuned[1].options) == {"action_limit": 1.0}
+    assert tuned[1].schedule == CEMSchedule(action_limit=1.0)
+    # Options a spec leaves out come from the defaults (the CLI's --cost, --goal-sigma, --tracker).
+    (spec,) = parse_methods("visual_mpc", EvalConfig(goal_sigma=2.0, tracker="oracle"))
+    assert spec.visual.goal_sigma == 2.0 and spec.tracker == "oracle" and spec.label == "visual_mpc"
+    (spec,) = parse_methods("visual_mpc[cost=distance;goal_sigma=0]", EvalConfig(goal_sigma=2.0))
+    assert spec.visual == VisualMPCOptions(cost="distance")
     for bad, message in [
         ("teleport", "unknown method"),
         ("visual_mpc[cost=hinge]", "expected logprob or distance"),
+        ("visual_mpc[cost=distance;goal_sigma=1]", r"visual_mpc\[cost=distance;goal_sigma=1.0\]: goal_sigma: .*cost=logprob"),
+        ("servo[tracker=camera]", "expected flow or oracle"),
+        ("visual_mpc[horizon=2;step_weights=1:1:1]", "one weight per horizon step"),
         ("random[cost=distance]", "takes no options"),
         ("visual_mpc[first_samples=many]", "bad value"),
         ("visual_mpc[tracker]", "key=value"),
@@ -150,19 +162,26 @@ def test_cli_rejects_bad_arguments(capsys):
     assert harness.run(cli_args(methods="initial", limit=0, quiet=True)) == 2
     assert harness.run(cli_args(methods="visual_mpc[cost=distance;goal_sigma=1]", quiet=True)) == 2
     assert "only applies to cost=logprob" in capsys.readouterr().err
+    assert harness.run(cli_args(methods="initial", goal_sigma=-1, quiet=True)) == 2
+    assert harness.run(cli_args(methods="initial", steps=0, quiet=True)) == 2
+    assert "steps: expected >= 1" in capsys.readouterr().err
 
 
 def test_a_bad_method_option_fails_before_any_episode_runs():
-    # Specs built directly (as a library caller may) skip parse_methods' checks; evaluate
-    # builds every method before running any episode.
+    # Specs built directly (as a library caller may) check their settings when made ...
+    with pytest.raises(ValueError, match="keep_elites: expected a share"):
+        MethodSpec("oracle_mpc", CEMSchedule(keep_elites=2.0))
+    with pytest.raises(ValueError, match="one weight per horizon step"):
+        MethodSpec("visual_mpc", CEMSchedule(horizon=2), VisualMPCOptions(step_weights=(1.0, 1.0, 1.0)))
+    with pytest.raises(ValueError, match="tracker"):
+        MethodSpec("servo", tracker="camera")
+    assert MethodSpec("oracle_mpc").label == "oracle_mpc"
+    # ... and evaluate builds every method before running any episode.
     suite = load_tasks("default")
     ran = []
-    for options, message in (((("keep_elites", 2.0),), r"oracle_mpc\[keep_elites=2.0\]: keep_elites: expected a share"),
-                             ((("replan_samples", 0),), "replan_samples")):
-        with pytest.raises(ValueError, match=message):
-            evaluate(suite, [MethodSpec("initial"), MethodSpec("oracle_mpc", options)],
-                     config=EvalConfig(steps=1), progress=False,
-                     on_episode=lambda label, record, trace: ran.append(label))
+    with pytest.raises(ValueError, match=r"methods: visual_mpc: checkpoint: visual_mpc needs a video prediction model"):
+        evaluate(suite, [MethodSpec("initial"), MethodSpec("visual_mpc")], config=EvalConfig(steps=1), progress=False,
+                 on_episode=lambda label, record, trace: ran.append(label))
     with pytest.raises(ValueError, match="no option"):
         parse_methods("initial,oracle_mpc[horizon=3;step_weights=1:1]")
     assert ran == []  # "initial" comes first in the list, yet none of its episodes ran
@@ -209,18 +228,19 @@ def test_method_options_reach_the_controllers():
             raise AssertionError
 
     task = load_tasks("default").tasks[0]
-    config = EvalConfig()
     tuned, plain, oracle = parse_methods(
         "visual_mpc[neighbourhood=0;action_limit=0.3;step_weights=0:0:1],visual_mpc,oracle_mpc[action_limit=1]"
     )
-    mpc = make_controller(tuned, task, Predictor(), config, seed=0)
+    mpc = make_controller(tuned, task, Predictor(), seed=0)
     assert mpc.neighbourhood == 0.0 and mpc.schedule.action_limit == 0.3
     assert mpc.planner.high == pytest.approx([0.3, 0.3]) and list(mpc.step_weights) == [0.0, 0.0, 1.0]
-    default = make_controller(plain, task, Predictor(), config, seed=0)
+    default = make_controller(plain, task, Predictor(), seed=0)
     assert default.neighbourhood == 2.0 and default.schedule.action_limit == 0.5 and default.step_weights is None
-    assert make_controller(oracle, task, None, config, seed=0).planner.high == [1.0, 1.0]
+    assert make_controller(oracle, task, None, seed=0).planner.high == [1.0, 1.0]
+    # Plan pictures only when GIFs are written (evaluate passes record=bool(gif_dir)).
+    assert default.record and not make_controller(plain, task, Predictor(), seed=0, record=False).record
     with pytest.raises(ValueError, match="action_limit"):
-        make_controller(parse_methods("visual_mpc[action_limit=2]")[0], task, Predictor(), config, seed=0)
+        parse_methods("visual_mpc[action_limit=2]")
 
 
 def test_final_error_splits_along_and_across_the_push():

@@ -9,7 +9,7 @@ from vfmpc.control.baselines import (
     simulated_pixels,
 )
 from vfmpc.control.controller import CEMController, CEMSchedule, Controller, PlanRecord
-from vfmpc.control.mpc import VisualMPC
+from vfmpc.control.mpc import VisualMPC, VisualMPCOptions
 from vfmpc.control.tracking import (
     DesignatedPoint,
     FlowTracker,
@@ -35,6 +35,7 @@ __all__ = [
     "RandomPolicy",
     "Servo",
     "VisualMPC",
+    "VisualMPCOptions",
     "ground_truth_pixels",
     "make_tracker",
     "pixel_to_plane",

@@ -13,15 +13,16 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
 
 from vfmpc.control.controller import CEMController, CEMSchedule, PlanRecord, _Best
 
-__all__ = ["VisualMPC", "neighbourhood_points", "DEFAULT_NEIGHBOURHOOD"]
+__all__ = ["VisualMPC", "VisualMPCOptions", "neighbourhood_points", "DEFAULT_NEIGHBOURHOOD", "COSTS"]
 
-DEFAULT_NEIGHBOURHOOD = 2.0  # px; chosen on the tune suite (see VisualMPC's docstring)
+DEFAULT_NEIGHBOURHOOD = 2.0  # px; chosen on the tune suite (see VisualMPCOptions)
 
 
 def neighbourhood_points(pixels: np.ndarray, goals: np.ndarray, radius: float, image_size: int,
@@ -42,6 +43,52 @@ def neighbourhood_points(pixels: np.ndarray, goals: np.ndarray, radius: float, i
 COSTS = ("logprob", "distance")
 
 
+@dataclass(frozen=True)
+class VisualMPCOptions:
+    """How visual MPC scores a sampled plan; every check of these settings is here.
+
+    cost: ``"logprob"`` (Σ_p log(P_p,H(g_p) + eps), the paper) or ``"distance"`` (expected
+        pixel distance to the goal, Ebert et al.).
+    goal_sigma: > 0 scores a Gaussian neighbourhood of the goal instead of its single pixel
+        (``logprob`` only).
+    eps: floor inside the logarithm.
+    step_weights: one weight per horizon step, passed to ``score_cdna`` (None: the last step).
+    neighbourhood: > 0 also scores the four points ``neighbourhood`` pixels above, below, left
+        and right of each designated pixel, each against its goal shifted by the same offset,
+        and averages the five (each designated pixel keeps its total weight). Points this close
+        are taken to move with the designated pixel on its object, and the mean over a small
+        patch is less exposed to one pixel's prediction error; 0 scores the designated pixels
+        alone (the paper). The default 2 px was chosen on the ``tune`` suite
+        (docs/EVALUATION.md).
+    """
+
+    cost: str = "logprob"
+    goal_sigma: float = 0.0
+    eps: float = 1e-12
+    step_weights: tuple[float, ...] | None = None
+    neighbourhood: float = DEFAULT_NEIGHBOURHOOD
+
+    def __post_init__(self) -> None:
+        if self.cost not in COSTS:
+            raise ValueError(f"cost: expected {' or '.join(COSTS)}, got {self.cost!r}")
+        if not np.isfinite(self.goal_sigma) or self.goal_sigma < 0:
+            raise ValueError(f"goal_sigma: expected a finite value >= 0, got {self.goal_sigma!r}")
+        if self.goal_sigma > 0 and self.cost != "logprob":
+            raise ValueError("goal_sigma: a Gaussian goal only applies to cost=logprob")
+        if not np.isfinite(self.neighbourhood) or self.neighbourhood < 0:
+            raise ValueError(f"neighbourhood: expected a finite radius >= 0 in pixels, got {self.neighbourhood!r}")
+        if self.step_weights is not None:
+            object.__setattr__(self, "step_weights", tuple(float(w) for w in self.step_weights))
+
+    def check_horizon(self, horizon: int) -> None:
+        """``step_weights`` must hold one weight per step of the plans scored."""
+        if self.step_weights is not None and len(self.step_weights) != horizon:
+            raise ValueError(
+                f"step_weights: expected one weight per horizon step ({horizon}), "
+                f"got shape ({len(self.step_weights)},)"
+            )
+
+
 class VisualMPC(CEMController):
     """Visual MPC driven by ``predictor.predict_flows`` (see ``docs/ARCHITECTURE.md``).
 
@@ -49,22 +96,9 @@ class VisualMPC(CEMController):
     ----------
     predictor: a ``VideoPredictor`` (or any object with ``predict_flows``, ``image_size``,
         ``action_dim``).
-    cost: ``"logprob"`` (Σ_p log(P_p,H(g_p) + eps), the paper) or ``"distance"`` (expected
-        pixel distance to the goal, Ebert et al.).
-    goal_sigma: > 0 scores a Gaussian neighbourhood of the goal instead of its single pixel.
-    eps: floor inside the logarithm.
-    pixel_weights, step_weights: passed to ``score_cdna``.
-    neighbourhood: > 0 also scores the four points ``neighbourhood`` pixels above, below, left
-        and right of each designated pixel, each against its goal shifted by the same offset,
-        and averages the five (each designated pixel keeps its total weight). Points this close
-        are taken to move with the designated pixel on its object, and the mean over a small
-        patch is less exposed to one pixel's prediction error; 0 scores the designated pixels
-        alone (the paper). The default 2 px was chosen on the ``tune`` suite (final/initial
-        0.38 -> 0.31, 3 repeats; on the held-out ``default`` suite 0.27 either way).
-    schedule: ``CEMSchedule`` (the paper's J, M, K, H; actions bounded to half the range);
-        keyword arguments named like its fields (``horizon``, ``first_iterations``,
-        ``first_samples``, ``elites``, ``replan_iterations``, ``replan_samples``,
-        ``tie_actions``, ``warm_start``, ``action_limit``, ...) override single fields.
+    options: ``VisualMPCOptions`` (cost, goal neighbourhood, step weights, pixel neighbourhood).
+    schedule: ``CEMSchedule`` (the paper's J, M, K, H; actions bounded to half the range).
+    pixel_weights: one weight per designated pixel, passed to ``score_cdna``.
     overlap_tracking: track on a worker thread while the model runs.
     record: keep the best plan's predicted frames and pixel distribution for GIFs.
     seed: CEM sampling seed.
@@ -76,48 +110,30 @@ class VisualMPC(CEMController):
     def __init__(
         self,
         predictor: Any,
-        cost: str = "logprob",
-        goal_sigma: float = 0.0,
-        eps: float = 1e-12,
-        pixel_weights: Sequence[float] | None = None,
-        step_weights: Sequence[float] | None = None,
+        options: VisualMPCOptions | None = None,
         schedule: CEMSchedule | None = None,
+        pixel_weights: Sequence[float] | None = None,
         overlap_tracking: bool = True,
         record: bool = True,
         seed: int = 0,
-        neighbourhood: float = DEFAULT_NEIGHBOURHOOD,
-        **schedule_overrides: Any,
     ):
-        if cost not in COSTS:
-            raise ValueError(f"cost: expected one of {COSTS}, got {cost!r}")
-        if not np.isfinite(goal_sigma) or goal_sigma < 0:
-            raise ValueError(f"goal_sigma: expected a finite value >= 0, got {goal_sigma!r}")
-        if goal_sigma > 0 and cost != "logprob":
-            raise ValueError('goal_sigma: a Gaussian goal only applies to cost="logprob"')
+        options = options or VisualMPCOptions()
+        if not isinstance(options, VisualMPCOptions):
+            raise TypeError(f"options: expected VisualMPCOptions, got {type(options).__name__}")
         if not hasattr(predictor, "predict_flows"):
             raise TypeError("predictor: expected an object with predict_flows(images, states, actions)")
         base = schedule or CEMSchedule()
-        if schedule_overrides:
-            unknown = set(schedule_overrides) - set(CEMSchedule.__dataclass_fields__)
-            if unknown:
-                raise TypeError(f"unexpected keyword argument(s): {', '.join(sorted(unknown))}")
-            base = CEMSchedule(**{**base.__dict__, **schedule_overrides})
+        options.check_horizon(base.horizon)
         super().__init__(int(predictor.action_dim), base, seed)
         self.predictor = predictor
+        self.options = options
         self.image_size = int(predictor.image_size)
-        self.cost = cost
-        self.goal_sigma = float(goal_sigma)
-        self.eps = float(eps)
+        self.cost = options.cost
+        self.goal_sigma = float(options.goal_sigma)
+        self.eps = float(options.eps)
         self.pixel_weights = None if pixel_weights is None else np.asarray(pixel_weights, np.float64)
-        self.step_weights = None if step_weights is None else np.asarray(step_weights, np.float64)
-        if self.step_weights is not None and self.step_weights.shape != (base.horizon,):
-            raise ValueError(
-                f"step_weights: expected one weight per horizon step ({base.horizon}), "
-                f"got shape {self.step_weights.shape}"
-            )
-        if not np.isfinite(neighbourhood) or neighbourhood < 0:
-            raise ValueError(f"neighbourhood: expected a finite radius >= 0 in pixels, got {neighbourhood!r}")
-        self.neighbourhood = float(neighbourhood)
+        self.step_weights = None if options.step_weights is None else np.asarray(options.step_weights, np.float64)
+        self.neighbourhood = float(options.neighbourhood)
         self.overlap_tracking = bool(overlap_tracking)
         self.record = bool(record)
         self._pool: ThreadPoolExecutor | None = None

@@ -30,6 +30,8 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "TRACKERS",
+    "check_tracker",
     "PixelTracker",
     "FlowTracker",
     "OracleTracker",
@@ -471,6 +473,16 @@ class FlowTracker:
         return self.pixels.copy()
 
 
+TRACKERS = ("flow", "oracle")
+
+
+def check_tracker(kind: str) -> str:
+    """``kind`` if it names a tracker ``make_tracker`` builds, else ValueError."""
+    if kind not in TRACKERS:
+        raise ValueError(f"tracker: expected {' or '.join(TRACKERS)}, got {kind!r}")
+    return kind
+
+
 def make_tracker(
     kind: str,
     image_size: int,
@@ -485,4 +497,5 @@ def make_tracker(
         if points is None:
             raise ValueError("points: the oracle tracker needs the designated body points")
         return OracleTracker(points, image_size)
-    raise ValueError(f"tracker: expected 'flow' or 'oracle', got {kind!r}")
+    check_tracker(kind)
+    raise AssertionError(kind)  # check_tracker knows every kind handled above

@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 
 from vfmpc.control.controller import Controller, PlanRecord
-from vfmpc.control.tracking import FlowTracker, ground_truth_pixels, make_tracker
+from vfmpc.control.mpc import VisualMPCOptions
+from vfmpc.control.tracking import FlowTracker, check_tracker, ground_truth_pixels, make_tracker
 from vfmpc.eval.tasks import Task, TaskSuite
 
 __all__ = [
@@ -44,6 +45,15 @@ class EvalConfig:
     track_size: int = 256
     gif_size: int = 192
     steps: int | None = None  # overrides every task's episode length
+
+    def __post_init__(self) -> None:
+        # cost and goal_sigma are the defaults of every visual_mpc spec: they must make one.
+        VisualMPCOptions(cost=self.cost, goal_sigma=self.goal_sigma)
+        check_tracker(self.tracker)
+        for name in ("track_size", "gif_size", "steps"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name}: expected >= 1, got {value}")
 
 
 @dataclass

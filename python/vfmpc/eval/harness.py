@@ -88,12 +88,12 @@ def evaluate(
             f"checkpoint: the model predicts {predictor.image_size}x{predictor.image_size} frames "
             f"but the tasks are at {suite.image_size}x{suite.image_size}"
         )
-    # Build every method once before any episode runs: a bad option (a step_weights list of
-    # the wrong length, a negative neighbourhood, specs not made by parse_methods) fails now,
+    # The specs checked their settings when they were made; build every method once before
+    # any episode runs, so one that cannot be built (visual_mpc without a model) fails now,
     # not after other methods' episodes.
     for spec in methods if suite.tasks else ():
         try:
-            make_controller(spec, suite.tasks[0], predictor, config, 0).close()
+            make_controller(spec, suite.tasks[0], predictor, 0).close()
         except (ValueError, TypeError) as err:
             raise type(err)(f"methods: {spec.label}: {err}") from err
     key = _config_key(suite, config, checkpoint_name, seed)
@@ -110,10 +110,10 @@ def evaluate(
             if cached is not None:
                 results[spec.label].append(cached)
                 continue
-            controller = make_controller(spec, task, predictor, config, _seed(seed, ti, repeat, METHODS.index(spec.kind)))
+            method_seed = _seed(seed, ti, repeat, METHODS.index(spec.kind))
+            controller = make_controller(spec, task, predictor, method_seed, record=bool(gif_dir))
             trace = EpisodeTrace() if gif_dir else None
-            tracker = dict(spec.options).get("tracker")
-            record = run_episode(env, suite, task, controller, config, tracker, trace)
+            record = run_episode(env, suite, task, controller, config, spec.tracker, trace)
             record["repeat"] = repeat
             results[spec.label].append(record)
             if trace is not None:
@@ -306,26 +306,16 @@ def run(args: argparse.Namespace) -> int:
         return _compare_only(args)
     try:
         suite = load_tasks(args.tasks)
-        methods = parse_methods(args.methods)
+        config = EvalConfig(cost=args.cost, goal_sigma=args.goal_sigma, tracker=args.tracker,
+                            track_size=args.track_size, steps=args.steps)
+        methods = parse_methods(args.methods, config)
         if args.limit is not None:
             if args.limit < 1:
                 raise ValueError(f"limit: expected >= 1, got {args.limit}")
             suite = TaskSuite(suite.name, suite.image_size, suite.tasks[: args.limit], suite.description)
-        if args.steps is not None and args.steps < 1:
-            raise ValueError(f"steps: expected >= 1, got {args.steps}")
-        if args.goal_sigma < 0:
-            raise ValueError(f"goal-sigma: expected >= 0, got {args.goal_sigma}")
-        for spec in methods:
-            options = dict(spec.options)
-            cost, sigma = options.get("cost", args.cost), options.get("goal_sigma", args.goal_sigma)
-            if spec.kind == "visual_mpc" and sigma > 0 and cost != "logprob":
-                raise ValueError(f"methods: {spec.label}: goal_sigma only applies to cost=logprob")
     except ValueError as exc:
         print(f"vfmpc eval: error: {exc}", file=sys.stderr)
         return 2
-    config = EvalConfig(
-        cost=args.cost, goal_sigma=args.goal_sigma, tracker=args.tracker, track_size=args.track_size, steps=args.steps
-    )
     summary = evaluate_suite(
         suite,
         methods,
