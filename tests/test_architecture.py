@@ -126,3 +126,19 @@ def test_every_cli_subcommand_names_an_importable_module():
         assert module in modules, f"{command}: {module} is not a module of the package"
         loaded = importlib.import_module(module)
         assert callable(loaded.add_arguments) and callable(loaded.run), command
+
+
+def test_no_private_name_is_imported_from_another_module():
+    crossing = []
+    for name, path in module_files().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("vfmpc"):
+                crossing += [f"{name}: from {node.module} import {a.name}" for a in node.names
+                             if a.name.startswith("_") and not a.name.startswith("__") and a.name != "_core"]
+    assert not crossing, "\n".join(crossing)
+
+
+def test_mujoco_gl_is_set_in_one_place():
+    setters = sorted(name for name, path in module_files().items()
+                     if 'environ.setdefault("MUJOCO_GL"' in path.read_text())
+    assert setters == ["vfmpc.sim"]

@@ -45,14 +45,11 @@ class _LastFrames:
         self.labels.append(f"{label} {record['task']}: {record['final']:.1f} px")
 
     def write(self, path: Path, columns: int) -> Path | None:
-        import imageio.v2 as imageio
-
-        from vfmpc.viz import contact_sheet
+        from vfmpc.viz import contact_sheet, write_png
 
         if not self.tiles:
             return None
-        imageio.imwrite(path, contact_sheet(self.tiles, columns, self.labels, panel=self.tiles[0].shape[0]))
-        return path
+        return write_png(path, contact_sheet(self.tiles, columns, self.labels, panel=self.tiles[0].shape[0]))
 
 
 def run(args: argparse.Namespace) -> int:

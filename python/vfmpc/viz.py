@@ -1,19 +1,22 @@
-"""Pictures of episodes: GIFs with designated/goal markers, the chosen plan's predicted frames
-and the designated-pixel probability heatmap, and contact sheets.
+"""Every picture vfmpc draws: GIFs of episodes with designated/goal markers, the chosen plan's
+predicted frames and the designated-pixel probability heatmap; contact sheets; and the
+helpers the other pictures are made of (scaling, labels, grey panels, atomic PNG/GIF writes).
 
 Marker colours: red = designated pixel (ground truth), green = its goal, yellow ring = the
 optical-flow track. Pixels are (row, col) at the task resolution, centres on integers.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any, Sequence
 
 import cv2
 import numpy as np
 
-__all__ = ["draw_markers", "heatmap", "zoomed_heatmap", "episode_frames", "write_episode_gif", "contact_sheet", "write_gif"]
+from vfmpc.files import atomic_write
+
+__all__ = ["draw_markers", "heatmap", "zoomed_heatmap", "episode_frames", "write_episode_gif", "contact_sheet", "write_gif",
+           "write_png", "upscale", "enlarge", "to_uint8", "grey_to_rgb", "label", "row_label", "stack_rows"]
 
 RED = (230, 30, 30)
 GREEN = (40, 210, 60)
@@ -21,10 +24,27 @@ YELLOW = (250, 220, 40)
 _SUBPIXEL_BITS = 4  # cv2 drawing with fractional coordinates
 
 
-def _upscale(image: np.ndarray, size: int) -> np.ndarray:
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """An image in [0, 1] (any float array) as uint8, rounded; uint8 input is returned as is."""
     image = np.asarray(image)
-    if image.dtype != np.uint8:
-        image = np.clip(np.asarray(image, np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if image.dtype == np.uint8:
+        return image
+    return np.clip(np.asarray(image, np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def grey_to_rgb(values: np.ndarray) -> np.ndarray:
+    """A [h, w] map in [0, 1] (a kernel mask, say) as a grey uint8 RGB panel."""
+    return np.repeat(to_uint8(values)[:, :, None], 3, axis=2)
+
+
+def enlarge(image: np.ndarray, factor: int) -> np.ndarray:
+    """Each pixel as a ``factor`` x ``factor`` block (nearest neighbour, any aspect ratio)."""
+    return np.repeat(np.repeat(np.asarray(image), factor, axis=0), factor, axis=1)
+
+
+def upscale(image: np.ndarray, size: int) -> np.ndarray:
+    """A square RGB image (uint8, or float in [0, 1]) resized to ``size`` x ``size`` uint8."""
+    image = to_uint8(image)
     if image.shape[0] == size:
         return image.copy()
     # Nearest neighbour keeps 64x64 pixels crisp when enlarged; area averaging avoids
@@ -78,10 +98,10 @@ def heatmap(probability: np.ndarray, size: int, background: np.ndarray | None = 
     norm = prob / peak if peak > 0 else prob
     grey = np.clip(np.sqrt(norm) * 255.0, 0, 255).astype(np.uint8)  # sqrt: the tails stay visible
     colours = cv2.cvtColor(cv2.applyColorMap(grey, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
-    colours = _upscale(colours, size)
+    colours = upscale(colours, size)
     if background is None:
         return colours
-    back = _upscale(background, size).astype(np.float32)
+    back = upscale(background, size).astype(np.float32)
     alpha = cv2.resize(np.sqrt(norm).astype(np.float32), (size, size), interpolation=cv2.INTER_NEAREST)
     alpha = (0.15 + 0.85 * alpha)[..., None]
     return np.clip(alpha * colours + (1 - alpha) * back * 0.6, 0, 255).astype(np.uint8)
@@ -115,7 +135,8 @@ def zoomed_heatmap(
     )
 
 
-def _label(panel: np.ndarray, text: str) -> np.ndarray:
+def label(panel: np.ndarray, text: str) -> np.ndarray:
+    """``panel`` with a dark title bar holding ``text`` above it."""
     bar = np.full((16, panel.shape[1], 3), 24, np.uint8)
     cv2.putText(bar, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (235, 235, 235), 1, cv2.LINE_AA)
     return np.vstack([bar, panel])
@@ -129,42 +150,61 @@ def episode_frames(trace: Any, image_size: int, goals: np.ndarray | None = None,
     has_heat = any(p.probability is not None for p in plans.values())
     frames = []
     for t, frame in enumerate(trace.frames):
-        camera = draw_markers(_upscale(frame, panel), image_size, trace.truth[t], goals, trace.tracked[t])
-        panels = [_label(camera, f"t={t}")]
+        camera = draw_markers(upscale(frame, panel), image_size, trace.truth[t], goals, trace.tracked[t])
+        panels = [label(camera, f"t={t}")]
         plan = plans.get(t)
         for h in range(horizon):
             if plan is not None and plan.predicted_images is not None:
-                image = draw_markers(_upscale(plan.predicted_images[h], panel), image_size, goals=goals)
+                image = draw_markers(upscale(plan.predicted_images[h], panel), image_size, goals=goals)
             else:
                 image = np.zeros((panel, panel, 3), np.uint8)
-            panels.append(_label(image, f"pred t+{h + 1}"))
+            panels.append(label(image, f"pred t+{h + 1}"))
         if has_heat:
             if plan is not None and plan.probability is not None:
                 back = plan.predicted_images[-1] if plan.predicted_images is not None else frame
                 image = zoomed_heatmap(plan.probability, back, image_size, plan.pixels, goals, panel)
             else:
                 image = np.zeros((panel, panel, 3), np.uint8)
-            panels.append(_label(image, "P(pixel), t+H, zoom"))
+            panels.append(label(image, "P(pixel), t+H, zoom"))
         frames.append(np.hstack(panels))
     return frames
+
+
+def row_label(text: str, height: int, width: int = 120) -> np.ndarray:
+    """A white ``height`` x ``width`` tile with ``text`` in black: the name of a sheet's row."""
+    tile = np.full((height, width, 3), 255, dtype=np.uint8)
+    cv2.putText(tile, text, (4, height // 2 + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return tile
+
+
+def stack_rows(rows: Sequence[np.ndarray], gap: int = 2) -> np.ndarray:
+    """Rows of equal width one above the other, ``gap`` white pixels between them."""
+    blank = np.full((gap, rows[0].shape[1], 3), 255, dtype=np.uint8)
+    return np.concatenate([r for row in rows for r in (row, blank)][:-1], axis=0)
+
+
+def write_png(path: str | Path, image: np.ndarray) -> Path:
+    """Write an RGB image as a PNG, atomically."""
+    import imageio.v3 as iio
+
+    with atomic_write(path) as tmp:
+        iio.imwrite(tmp, np.asarray(image, np.uint8))
+    return Path(path)
 
 
 def write_gif(path: str | Path, frames: Sequence[np.ndarray], fps: float = 4.0) -> None:
     """Write frames as a looping GIF, atomically (temporary name, then rename)."""
     import imageio.v2 as imageio
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.gif")
-    imageio.mimsave(tmp, [np.asarray(f, np.uint8) for f in frames], duration=1.0 / fps, loop=0)
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        imageio.mimsave(tmp, [np.asarray(f, np.uint8) for f in frames], duration=1.0 / fps, loop=0)
 
 
 def write_episode_gif(path: str | Path, trace: Any, image_size: int, title: str = "", goals: np.ndarray | None = None, fps: float = 4.0) -> None:
     goals = goals if goals is not None else getattr(trace, "goals", None)
     frames = episode_frames(trace, image_size, goals)
     if title:
-        frames = [_label(f, title) for f in frames]
+        frames = [label(f, title) for f in frames]
     write_gif(path, frames, fps)
 
 
@@ -172,9 +212,9 @@ def contact_sheet(images: Sequence[np.ndarray], columns: int, labels: Sequence[s
     """A grid of RGB images (each upscaled to ``panel``), optionally labelled."""
     if not images:
         raise ValueError("images: need at least one image")
-    tiles = [_upscale(im, panel) for im in images]
+    tiles = [upscale(im, panel) for im in images]
     if labels is not None:
-        tiles = [_label(t, s) for t, s in zip(tiles, labels)]
+        tiles = [label(t, s) for t, s in zip(tiles, labels)]
     rows = []
     blank = np.zeros_like(tiles[0])
     for start in range(0, len(tiles), columns):

@@ -10,7 +10,7 @@ import numpy as np
 
 from vfmpc.control.tracking import PixelTracker
 
-__all__ = ["Controller", "PlanRecord", "CEMSchedule", "CEMController"]
+__all__ = ["Controller", "PlanRecord", "CEMSchedule", "CEMController", "BestSample"]
 
 
 @dataclass
@@ -123,7 +123,10 @@ class CEMSchedule:
 
 
 @dataclass
-class _Best:
+class BestSample:
+    """The best-scored sample of one planning step, with its per-sample ``extra`` entries
+    (what ``CEMController._record`` turns into the step's ``PlanRecord``)."""
+
     score: float = -np.inf
     actions: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
@@ -166,7 +169,7 @@ class CEMController(Controller):
     def _score(self, actions: np.ndarray, iteration: int) -> tuple[np.ndarray, dict[str, Any]]:
         raise NotImplementedError
 
-    def _record(self, best: _Best) -> PlanRecord:
+    def _record(self, best: BestSample) -> PlanRecord:
         return PlanRecord(self.t, best.actions, best.score, self.pixels.copy())
 
     # The loop ---------------------------------------------------------------------------
@@ -184,7 +187,7 @@ class CEMController(Controller):
             self.planner.shift()
         self._timing["cem_s"] += time.perf_counter() - tic
         self._begin_step(env, obs)
-        best = _Best()
+        best = BestSample()
         for j in range(iterations):
             tic = time.perf_counter()
             actions = np.asarray(self.planner.ask(samples))
@@ -200,7 +203,7 @@ class CEMController(Controller):
             # NaN ranks last, as in the planner: never the executed sample while any is finite.
             i = int(np.nanargmax(scores)) if np.isfinite(scores).any() else 0
             if scores[i] > best.score or best.actions is None:
-                best = _Best(float(scores[i]), actions[i].copy(), {k: v[i] for k, v in extra.items()})
+                best = BestSample(float(scores[i]), actions[i].copy(), {k: v[i] for k, v in extra.items()})
         # The plan record (GIF material) is bookkeeping, not part of the replan time.
         self._timing["total_s"] = time.perf_counter() - start
         self.plans.append(self._record(best))

@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from vfmpc.control.controller import CEMController, CEMSchedule, PlanRecord, _Best
+from vfmpc.control.controller import CEMController, CEMSchedule, PlanRecord, BestSample
 
 __all__ = ["VisualMPC", "VisualMPCOptions", "neighbourhood_points", "DEFAULT_NEIGHBOURHOOD", "COSTS"]
 
@@ -213,7 +213,7 @@ class VisualMPC(CEMController):
         return neighbourhood_points(self.pixels, self.goals, self.neighbourhood, self.image_size,
                                     self.pixel_weights)
 
-    def _record(self, best: _Best) -> PlanRecord:
+    def _record(self, best: BestSample) -> PlanRecord:
         record = PlanRecord(self.t, best.actions, best.score, self.pixels.copy())
         if self.record and best.extra:
             from vfmpc import propagate_cdna

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -24,6 +23,7 @@ import numpy as np
 
 from vfmpc.data import shards as shard_io
 from vfmpc.data.episodes import DEFAULT_SPEED, CollectConfig, make_env, run_episode
+from vfmpc.files import write_json_atomic
 
 MANIFEST = "collection.json"
 
@@ -66,9 +66,9 @@ _WORKER_ENV: dict[tuple, Any] = {}
 
 def collect_shard(cfg: CollectConfig, shard: int, out_dir: str) -> dict[str, float]:
     """Generate and write one shard; returns counts for the summary. Runs in a worker."""
-    import mujoco
+    from vfmpc.sim import env as sim_env  # first: it sets MUJOCO_GL before MuJoCo loads
 
-    from vfmpc.sim import env as sim_env
+    import mujoco
     from vfmpc.sim.objects import SHAPES
 
     key = (cfg.image_size, cfg.lift, cfg.num_objects, cfg.family)
@@ -105,9 +105,7 @@ def _check_manifest(out: Path, cfg: CollectConfig) -> None:
             raise ValueError(f"--out {out}: holds a collection made with different settings "
                              f"({', '.join(diff)}); use a new folder")
         return
-    tmp = path.with_name(MANIFEST + shard_io.TEMP_MARK + str(os.getpid()))
-    tmp.write_text(json.dumps(wanted, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_json_atomic(path, wanted)
 
 
 def motion_share(out: Path) -> tuple[float, int]:
@@ -160,8 +158,6 @@ def collect(cfg: CollectConfig, out: Path, workers: int = 1, progress: bool = Tr
                     totals[k] += stats[k]
                 bar.update(int(stats["episodes"]))
         else:
-            os.environ.setdefault("MUJOCO_GL", "egl")
-            os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
             context = multiprocessing.get_context("spawn")  # a fresh EGL context per worker
             with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context) as pool:
                 futures = [pool.submit(collect_shard, cfg, shard, str(out)) for shard in todo]

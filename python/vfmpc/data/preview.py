@@ -8,17 +8,7 @@ import numpy as np
 
 ROBOTS = (0, 1, 2, 3)
 FRAMES = (0, 3, 6, 9, 12, 15)
-LABEL_WIDTH = 120
 SCALE = 2
-
-
-def _label(text: str, height: int) -> np.ndarray:
-    import cv2
-
-    tile = np.full((height, LABEL_WIDTH, 3), 255, dtype=np.uint8)
-    cv2.putText(tile, text, (4, height // 2 + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
-                cv2.LINE_AA)
-    return tile
 
 
 def contact_sheet(seed: int = 0, image_size: int = 64, num_objects: tuple[int, int] = (1, 3),
@@ -26,6 +16,7 @@ def contact_sheet(seed: int = 0, image_size: int = 64, num_objects: tuple[int, i
                   ) -> np.ndarray:
     """uint8 [H, W, 3]: one row per (family, robot); the columns are frames of one episode."""
     from vfmpc.data.episodes import CollectConfig, make_env, run_episode
+    from vfmpc.viz import enlarge, row_label, stack_rows
 
     rows = []
     for family in ("train", "novel"):
@@ -35,25 +26,16 @@ def contact_sheet(seed: int = 0, image_size: int = 64, num_objects: tuple[int, i
         try:
             for index, robot in enumerate(robots):
                 episode = run_episode(env, cfg, index, robot=robot)
-                strip = np.concatenate([episode["images"][t] for t in frames], axis=1)
-                strip = np.kron(strip, np.ones((SCALE, SCALE, 1), dtype=np.uint8))
-                rows.append(np.concatenate([_label(f"{family} robot {robot}", strip.shape[0]),
-                                            strip], axis=1))
+                strip = enlarge(np.concatenate([episode["images"][t] for t in frames], axis=1), SCALE)
+                rows.append(np.concatenate([row_label(f"{family} robot {robot}", strip.shape[0]), strip], axis=1))
         finally:
             env.close()
-    gap = np.full((2, rows[0].shape[1], 3), 255, dtype=np.uint8)
-    return np.concatenate([r for row in rows for r in (row, gap)][:-1], axis=0)
+    return stack_rows(rows)
 
 
 def write_contact_sheet(path: Path, seed: int = 0, image_size: int = 64,
                         num_objects: tuple[int, int] = (1, 3)) -> Path:
     """Render the contact sheet and write it atomically as a PNG at ``path``."""
-    import imageio.v3 as iio
+    from vfmpc.viz import write_png
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    sheet = contact_sheet(seed=seed, image_size=image_size, num_objects=tuple(num_objects))
-    tmp = path.with_name(path.name + ".tmp.png")
-    iio.imwrite(tmp, sheet)
-    tmp.replace(path)
-    return path
+    return write_png(path, contact_sheet(seed=seed, image_size=image_size, num_objects=tuple(num_objects)))

@@ -30,15 +30,15 @@ File attributes: ``format_version``, ``image_size``, ``steps``, ``family``, ``ac
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vfmpc.files import TEMP_MARK, atomic_write
+
 FORMAT_VERSION = 1
 SHARD_GLOB = "shard-*.h5"
-TEMP_MARK = ".tmp-"
 REQUIRED_DATASETS = ("images", "actions", "states", "robot", "seeds")
 
 
@@ -55,25 +55,18 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray], scenes: list[str],
     """Write a shard atomically: to a temporary name in the same folder, then rename."""
     import h5py
 
-    path = Path(path)
-    tmp = path.with_name(f"{path.name}{TEMP_MARK}{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as f:
-            for name, value in arrays.items():
-                if name == "images":
-                    # one chunk per episode: a training window reads one decompression
-                    f.create_dataset(name, data=value, chunks=(1, *value.shape[1:]),
-                                     compression="lzf")
-                else:
-                    f.create_dataset(name, data=value)
-            f.create_dataset("scenes", data=np.array(scenes, dtype=object),
-                             dtype=h5py.string_dtype())
-            for key, value in attrs.items():
-                f.attrs[key] = value
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_write(path) as tmp, h5py.File(tmp, "w") as f:
+        for name, value in arrays.items():
+            if name == "images":
+                # one chunk per episode: a training window reads one decompression
+                f.create_dataset(name, data=value, chunks=(1, *value.shape[1:]),
+                                 compression="lzf")
+            else:
+                f.create_dataset(name, data=value)
+        f.create_dataset("scenes", data=np.array(scenes, dtype=object),
+                         dtype=h5py.string_dtype())
+        for key, value in attrs.items():
+            f.attrs[key] = value
 
 
 def read_header(path: Path) -> dict[str, Any]:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import re
 import sys
 import time
@@ -27,8 +26,9 @@ import numpy as np
 from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
 from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
 from vfmpc.eval.tasks import BUILTIN_SUITES, TaskSuite, load_tasks
+from vfmpc.files import write_json_atomic
 
-__all__ = ["evaluate", "evaluate_suite", "write_json_atomic", "add_arguments", "run"]
+__all__ = ["evaluate", "evaluate_suite", "add_arguments", "run"]
 
 
 def _seed(*parts: int) -> int:
@@ -187,14 +187,6 @@ def evaluate_suite(
 
 def _safe_name(label: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.=-]+", "_", label).strip("_")
-
-
-def write_json_atomic(path: str | Path, data: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

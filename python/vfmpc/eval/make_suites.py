@@ -20,15 +20,14 @@ settings on it, so that ``default`` stays a held-out test.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from vfmpc.eval.tasks import TASKS_DIR, parse_tasks
+from vfmpc.files import write_json_atomic
 
 IMAGE_SIZE = 64
 STEPS = 15
@@ -271,9 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.suites.split(","):
         suite = make_suite(name)
         path = out / f"{name}.json"
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(suite, indent=1) + "\n")
-        os.replace(tmp, path)
+        write_json_atomic(path, suite, indent=1)
         print(f"{path}: {len(suite['tasks'])} tasks")
     return 0
 

@@ -11,8 +11,6 @@ steps 1…H, then over sequences. ``--gif`` writes, per sequence, frames of
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
+from vfmpc.files import write_json_atomic
 from vfmpc.model.cdna import CDNA, CONTEXT_FRAMES
 from vfmpc.model.checkpoint import load_model
 from vfmpc.model.metrics import score_rollout
@@ -28,6 +27,7 @@ from vfmpc.model.predictor import choose_device, configure_threads, load_predict
 
 DEFAULT_HORIZONS = (3, 8)
 GIF_SCALE = 3  # nearest-neighbour upscaling so 64×64 frames are visible
+GIF_FPS = 2.5
 
 
 def parse_horizons(text: str) -> tuple[int, ...]:
@@ -88,20 +88,10 @@ def format_table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _to_uint8(chw: np.ndarray) -> np.ndarray:
-    return (np.clip(chw.transpose(1, 2, 0), 0, 1) * 255 + 0.5).astype(np.uint8)
-
-
-def _mask_tile(mask: np.ndarray) -> np.ndarray:
-    gray = (np.clip(mask, 0, 1) * 255 + 0.5).astype(np.uint8)
-    return np.repeat(gray[:, :, None], 3, axis=2)
-
-
 def write_gifs(model: CDNA, dataset: Any, out_dir: Path, count: int, device: torch.device) -> list[Path]:
     """GIFs of [ground truth | prediction | two strongest kernel masks] for `count` sequences."""
-    import imageio.v2 as imageio
+    from vfmpc.viz import enlarge, grey_to_rgb, to_uint8, write_gif
 
-    out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     model.eval()
     for i in range(min(count, len(dataset))):
@@ -121,16 +111,13 @@ def write_gifs(model: CDNA, dataset: Any, out_dir: Path, count: int, device: tor
         frames = []
         for t in range(truth.shape[0]):
             pred = truth[t] if t < CONTEXT_FRAMES else outputs[t - CONTEXT_FRAMES].image[0].cpu().numpy()
-            tiles = [_to_uint8(truth[t]), _to_uint8(pred)]
+            tiles = [to_uint8(truth[t].transpose(1, 2, 0)), to_uint8(pred.transpose(1, 2, 0))]
             for c in strongest:
-                tiles.append(_mask_tile(masks[t - CONTEXT_FRAMES, c]) if t >= CONTEXT_FRAMES and masks is not None
+                tiles.append(grey_to_rgb(masks[t - CONTEXT_FRAMES, c]) if t >= CONTEXT_FRAMES and masks is not None
                              else np.zeros((h, w, 3), np.uint8))
-            strip = np.concatenate(tiles, axis=1)
-            frames.append(np.repeat(np.repeat(strip, GIF_SCALE, axis=0), GIF_SCALE, axis=1))
+            frames.append(enlarge(np.concatenate(tiles, axis=1), GIF_SCALE))
         path = out_dir / f"sequence-{i:03d}.gif"
-        tmp = path.with_name(path.name + ".tmp.gif")
-        imageio.mimsave(tmp, frames, duration=0.4, loop=0)
-        os.replace(tmp, path)
+        write_gif(path, frames, fps=GIF_FPS)
         paths.append(path)
     return paths
 
@@ -156,14 +143,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-sequences", type=int, default=None)
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--device", default=None)
-
-
-def _write_json(path: str, result: dict[str, Any]) -> None:
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
 
 
 def _run_motion(args: argparse.Namespace, horizon: int) -> int:
@@ -193,15 +172,13 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
             results[c]["ranking"] = score_ranking(p, windows)
         print()
         print(format_ranking_table({c: r["ranking"] for c, r in results.items()}))
-    _write_json(args.json, {"tasks": str(args.tasks), "rollout_speed": args.rollout_speed,
+    write_json_atomic(args.json, {"tasks": str(args.tasks), "rollout_speed": args.rollout_speed,
                             "rank_actions": args.rank_actions, "checkpoints": results})
     if args.gif:
-        import imageio.v3 as iio
+        from vfmpc.viz import write_png
 
-        out = Path(args.gif)
-        out.mkdir(parents=True, exist_ok=True)
-        iio.imwrite(out / "motion.png", motion_sheet(predictors, windows, count=args.gif_count))
-        print(f"wrote {out / 'motion.png'}", file=sys.stderr)
+        path = write_png(Path(args.gif) / "motion.png", motion_sheet(predictors, windows, count=args.gif_count))
+        print(f"wrote {path}", file=sys.stderr)
     return 0
 
 
@@ -223,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)
     print(format_table(result))
-    _write_json(args.json, result)
+    write_json_atomic(args.json, result)
     if args.gif:
         paths = write_gifs(model, dataset, Path(args.gif), args.gif_count, device)
         print(f"wrote {len(paths)} GIFs to {args.gif}", file=sys.stderr)

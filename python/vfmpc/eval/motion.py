@@ -383,7 +383,7 @@ def motion_sheet(predictors: dict[str, Any], windows: Sequence[MotionWindow], co
     """A picture of the ``count`` windows with the largest true motion: per row, the last
     context frame (designated pixel red, where it truly went green), then for each predictor
     its predicted distribution (zoomed) with the same two markers."""
-    from vfmpc.viz import contact_sheet, draw_markers, zoomed_heatmap, _upscale
+    from vfmpc.viz import contact_sheet, draw_markers, upscale, zoomed_heatmap
 
     if not windows:
         raise ValueError("windows: nothing to draw")
@@ -394,7 +394,7 @@ def motion_sheet(predictors: dict[str, Any], windows: Sequence[MotionWindow], co
     for w in order:
         frame = w.images[1]
         size = frame.shape[0]
-        tiles.append(draw_markers(_upscale(frame, panel), size, truth=w.start, goals=w.end))
+        tiles.append(draw_markers(upscale(frame, panel), size, truth=w.start, goals=w.end))
         labels.append(f"{w.task} step {w.step}: {np.linalg.norm(w.end - w.start, axis=1).mean():.1f} px")
         for name, predictor in predictors.items():
             tiles.append(zoomed_heatmap(_predicted_maps(predictor, w)[0], frame, size, w.start, w.end, panel))

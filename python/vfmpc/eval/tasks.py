@@ -37,6 +37,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from vfmpc.control.tracking import DesignatedPoint, ground_truth_pixels
+from vfmpc.fields import check_fields
 
 __all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SUITES", "GOAL_TYPES"]
 
@@ -144,12 +145,7 @@ def _parse_task(data: Any, where: str, image_size: int) -> Task:
 
     if not isinstance(data, Mapping):
         raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
-    unknown = sorted(set(data) - set(_TASK_FIELDS))
-    if unknown:
-        raise ValueError(f"{where}.{unknown[0]}: unknown field (allowed: {', '.join(_TASK_FIELDS)})")
-    for name in _REQUIRED_TASK_FIELDS:
-        if name not in data:
-            raise ValueError(f"{where}.{name}: missing required field")
+    check_fields(data, _TASK_FIELDS, _REQUIRED_TASK_FIELDS, where=where)
     name = data["name"]
     if not isinstance(name, str) or not name:
         raise ValueError(f"{where}.name: expected a non-empty string, got {name!r}")
@@ -176,12 +172,7 @@ def _parse_task(data: Any, where: str, image_size: int) -> Task:
         at = f"{where}.designated[{j}]"
         if not isinstance(p, Mapping):
             raise ValueError(f"{at}: expected an object with 'object' and 'local'")
-        extra = sorted(set(p) - {"object", "local"})
-        if extra:
-            raise ValueError(f"{at}.{extra[0]}: unknown field (allowed: object, local)")
-        for key in ("object", "local"):
-            if key not in p:
-                raise ValueError(f"{at}.{key}: missing required field")
+        check_fields(p, ("object", "local"), ("object", "local"), where=at)
         index = _int(p["object"], f"{at}.object", 0)
         if index >= len(objects):
             raise ValueError(
@@ -217,11 +208,7 @@ def parse_tasks(data: Any, source: str = "tasks") -> TaskSuite:
     try:
         if not isinstance(data, Mapping):
             raise ValueError(f"expected a JSON object with a 'tasks' list, got {type(data).__name__}")
-        unknown = sorted(set(data) - set(_SUITE_FIELDS))
-        if unknown:
-            raise ValueError(f"{unknown[0]}: unknown field (allowed: {', '.join(_SUITE_FIELDS)})")
-        if "tasks" not in data:
-            raise ValueError("tasks: missing required field")
+        check_fields(data, _SUITE_FIELDS, ("tasks",))
         image_size = _int(data.get("image_size", 64), "image_size", 16)
         description = data.get("description", "")
         if not isinstance(description, str):

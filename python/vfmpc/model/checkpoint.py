@@ -8,12 +8,12 @@ state, the step and the RNG states so ``vfmpc train --resume`` continues exactly
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from vfmpc.files import atomic_write
 from vfmpc.model.cdna import CDNA, CDNAConfig
 
 FORMAT = "vfmpc-cdna"
@@ -40,22 +40,10 @@ def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
-    """Write to a temporary file in the same directory, then rename over `path`, so a kill
-    mid-write never leaves a truncated checkpoint behind."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; checkpoints are ordinary shared files
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """``torch.save`` through ``atomic_write``: a kill mid-write never leaves a truncated
+    checkpoint behind."""
+    with atomic_write(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def weights_payload(config: CDNAConfig, model_state: dict[str, torch.Tensor]) -> dict[str, Any]:

@@ -34,6 +34,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
+from vfmpc.files import atomic_write
 from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters, ground_truth_count
 from vfmpc.model.checkpoint import (
     FORMAT,
@@ -263,12 +264,10 @@ class CsvLog:
         if resume_step is not None and path.exists():
             with open(path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if r.get("step") and int(r["step"]) <= resume_step]
-        tmp = path.with_suffix(".csv.tmp")
-        with open(tmp, "w", newline="") as f:
+        with atomic_write(path) as tmp, open(tmp, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
             writer.writeheader()
             writer.writerows(rows)
-        os.replace(tmp, path)
         self.file = open(path, "a", newline="")
         self.writer = csv.DictWriter(self.file, fieldnames=LOG_FIELDS)
 

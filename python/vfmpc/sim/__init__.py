@@ -1,5 +1,10 @@
 """The MuJoCo pushing simulator: ``PushEnv`` (registered as ``vfmpc/Push-v0``), the scene
-schema (``Scene``/``ObjectSpec``) and the object library."""
+schema (``Scene``/``ObjectSpec``) and the object library.
+
+MuJoCo renders headless through EGL unless ``MUJOCO_GL`` says otherwise. MuJoCo reads the
+variable when it is imported, and every module of vfmpc that renders imports MuJoCo through
+this package (``vfmpc.sim.env`` runs this file first), so this is the one place it is set.
+"""
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")

@@ -34,8 +34,8 @@ class CameraPose:
 
     @property
     def quat(self) -> np.ndarray:
-        from vfmpc.sim.objects import _mat_to_quat
-        return _mat_to_quat(self.rot)
+        from vfmpc.sim.objects import mat_to_quat
+        return mat_to_quat(self.rot)
 
 
 def _look_at(pos: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:

@@ -1,24 +1,19 @@
 """``PushEnv``: a MuJoCo table-top pushing world with the Gymnasium API."""
 from __future__ import annotations
 
-import os
+import itertools
+from dataclasses import dataclass
+from importlib import resources
+from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
 
-import itertools  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
-from importlib import resources  # noqa: E402
-from typing import Any  # noqa: E402
-
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-
-from vfmpc.sim import camera as cam  # noqa: E402
-from vfmpc.sim import objects as lib  # noqa: E402
-from vfmpc.sim.scene import (BIN_HALF, MAX_OBJECTS_PER_SCENE, PUSHER_LIMIT,  # noqa: E402
+from vfmpc.sim import camera as cam
+from vfmpc.sim import objects as lib
+from vfmpc.sim.scene import (BIN_HALF, MAX_OBJECTS_PER_SCENE, PUSHER_LIMIT,
                              PUSHER_RADIUS, ObjectSpec, Scene, sample_scene)
 
 

@@ -159,7 +159,7 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
-def _mat_to_quat(r: np.ndarray) -> np.ndarray:
+def mat_to_quat(r: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) of a proper rotation matrix (Shepperd's method)."""
     trace = np.trace(r)
     if trace > 0:
@@ -193,7 +193,7 @@ def mass_properties(shape: str, size: np.ndarray, mass: float
     principal, axes = np.linalg.eigh(inertia)
     if np.linalg.det(axes) < 0:
         axes[:, 0] = -axes[:, 0]
-    return centre, principal, _mat_to_quat(axes)
+    return centre, principal, mat_to_quat(axes)
 
 
 def rgb_hue_saturation(rgb: np.ndarray) -> tuple[float, float]:

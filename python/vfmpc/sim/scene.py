@@ -26,6 +26,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from vfmpc.fields import check_fields
 from vfmpc.sim import objects as lib
 
 # Geometry of the world (metres); the MJCF template is filled in from these.
@@ -120,12 +121,7 @@ class ObjectSpec:
     def from_dict(cls, data: Mapping[str, Any], name: str = "object") -> "ObjectSpec":
         if not isinstance(data, Mapping):
             raise ValueError(f"{name}: expected a dict, got {type(data).__name__}")
-        unknown = sorted(set(data) - set(_OBJECT_FIELDS))
-        if unknown:
-            raise ValueError(f"{name}.{unknown[0]}: unknown field (allowed: {', '.join(_OBJECT_FIELDS)})")
-        for required in ("shape", "size", "pos"):
-            if required not in data:
-                raise ValueError(f"{name}.{required}: missing required field")
+        check_fields(data, _OBJECT_FIELDS, ("shape", "size", "pos"), where=name)
         spec = cls.__new__(cls)
         spec.shape = data["shape"]
         spec.size = data["size"]
@@ -179,11 +175,7 @@ class Scene:
     def from_dict(cls, data: Mapping[str, Any]) -> "Scene":
         if not isinstance(data, Mapping):
             raise ValueError(f"scene: expected a dict, got {type(data).__name__}")
-        unknown = sorted(set(data) - set(_SCENE_FIELDS))
-        if unknown:
-            raise ValueError(f"{unknown[0]}: unknown scene field (allowed: {', '.join(_SCENE_FIELDS)})")
-        if "objects" not in data:
-            raise ValueError("objects: missing required field")
+        check_fields(data, _SCENE_FIELDS, ("objects",), what="scene field")
         raw_objects = data["objects"]
         if not isinstance(raw_objects, (list, tuple)):
             raise ValueError(f"objects: expected a list, got {type(raw_objects).__name__}")
