@@ -138,7 +138,7 @@ def create_app(
                 predictor = await run_in_threadpool(runner.predictor)
             except Exception as exc:
                 raise _ModelUnavailable(f"checkpoint: cannot load {checkpoint!r}: {exc}") from exc
-        await run_in_threadpool(check_controller, req.spec, task, predictor, runner.config)
+        await run_in_threadpool(check_controller, req.spec, task, predictor)
         episode = runner.submit(task, req.spec, req.seed)
         return JSONResponse({"id": episode.id}, status_code=201, headers={"Location": f"/api/episodes/{episode.id}"})
 

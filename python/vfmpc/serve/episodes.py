@@ -131,11 +131,11 @@ def parse_request(body: Any, image_size: int) -> EpisodeRequest:
     return EpisodeRequest(scene, pixels, goals, spec, steps, seed)
 
 
-def check_controller(spec: MethodSpec, task: Task, predictor: Any, config: EvalConfig) -> None:
+def check_controller(spec: MethodSpec, task: Task, predictor: Any) -> None:
     """Build the method's controller once, so options that only the controller checks
     (``step_weights`` of the wrong length, ``goal_sigma`` with ``cost=distance``) are a 400."""
     try:
-        make_controller(spec, task, predictor, config, 0).close()
+        make_controller(spec, task, predictor, 0, record=False).close()
     except (ValueError, TypeError) as exc:
         raise BadInput(f"options: {spec.label}: {exc}") from None
 
@@ -382,14 +382,14 @@ class EpisodeRunner:
     def _run(self, episode: Episode) -> None:
         try:
             predictor = self.predictor() if episode.spec.kind == "visual_mpc" else None
-            episode.controller = make_controller(episode.spec, episode.task, predictor, self.config, episode.seed)
+            episode.controller = make_controller(episode.spec, episode.task, predictor, episode.seed)
             if self._env is None:
                 from vfmpc.sim import PushEnv
 
                 self._env = PushEnv(image_size=self.image_size)
             env = _WatchedEnv(CachedCameraEnv(self._env), episode)
             suite = TaskSuite("serve", self.image_size, (episode.task,))
-            tracker = dict(episode.spec.options).get("tracker")
+            tracker = episode.spec.tracker
             record = run_episode(env, suite, episode.task, episode.controller, self.config, tracker, episode.trace)
             record["method"] = episode.spec.label
             episode.record = record
@@ -414,11 +414,11 @@ def png(image: np.ndarray) -> bytes:
 def frame_image(episode: Episode, t: int, scale: int) -> np.ndarray:
     """Camera frame ``t`` enlarged ``scale`` times (nearest), with the true pixel (red), the
     tracked one (yellow ring) and the goal (green), as in the GIFs."""
-    from vfmpc.viz import _upscale, draw_markers
+    from vfmpc.viz import draw_markers, upscale
 
     trace = episode.trace
     size = episode.image_size
-    return draw_markers(_upscale(trace.frames[t], size * scale), size, trace.truth[t], trace.goals, trace.tracked[t])
+    return draw_markers(upscale(trace.frames[t], size * scale), size, trace.truth[t], trace.goals, trace.tracked[t])
 
 
 def predicted_image(episode: Episode, t: int, panel: int) -> np.ndarray | None:
