@@ -95,26 +95,43 @@ def test_random_scenes_fit_and_do_not_overlap(family):
 
 
 def test_families_never_share_a_shape_colour_combination():
+    import colorsys
+
     rng = np.random.default_rng(0)
-    samples = {f: [lib.sample_object(rng, f) for _ in range(600)] for f in lib.FAMILIES}
+    samples = {f: [lib.sample_object(rng, f) for _ in range(1000)] for f in lib.FAMILIES}
     for family, objs in samples.items():
         for o in objs:
             assert lib.classify_object(o.shape, o.size, o.rgba) == family
-    # an independent look at the two generated sets: hue ranges and shape kinds/proportions
-    hues = {f: np.array([lib.rgb_hue_saturation(o.rgba)[0] for o in objs])
-            for f, objs in samples.items()}
-    assert hues["train"].max() < hues["novel"].min()
+    # an independent look at the two generated sets, in HSV: novel colours are bright,
+    # saturated and cyan-to-magenta; train colours are warm, grey or dark
+    hsv = {f: np.array([colorsys.rgb_to_hsv(*o.rgba[:3]) for o in objs]) for f, objs in samples.items()}
+    h, s, v = hsv["novel"].T
+    assert h.min() >= 0.5 and h.max() <= 0.9 and s.min() >= 0.55 and v.min() >= 0.55
+    h, s, v = hsv["train"].T
+    assert np.all((h <= 0.42) | (s <= 0.3) | (v <= 0.45))
+    # the broadened train colours: grey and dark ones, and every hue among them
+    assert (s <= 0.3).mean() > 0.15 and (v <= 0.45).mean() > 0.15
+    assert np.histogram(h[(s <= 0.3) | (v <= 0.45)], bins=10, range=(0, 1))[0].min() > 0
 
     def shape_class(o):
         if o.shape == "box":
             aspect = max(o.size[:2]) / min(o.size[:2])
-            return "box<=1.8" if aspect <= 1.8 else ("box>=2.5" if aspect >= 2.5 else "box-gap")
+            return "box<=2.2" if aspect <= 2.2 else ("box>=2.5" if aspect >= 2.5 else "box-gap")
         return o.shape
 
-    combos = {f: {(shape_class(o), int(lib.rgb_hue_saturation(o.rgba)[0] * 20)) for o in objs}
-              for f, objs in samples.items()}
-    assert combos["train"].isdisjoint(combos["novel"])
     kinds = {f: {shape_class(o) for o in objs} for f, objs in samples.items()}
-    assert kinds["train"] == {"box<=1.8", "cylinder", "L"}
+    assert kinds["train"] == {"box<=2.2", "cylinder", "L"}
     assert kinds["novel"] == {"box>=2.5", "capsule", "T"}
+    aspects = [max(o.size[:2]) / min(o.size[:2]) for o in samples["train"] if o.shape == "box"]
+    assert min(aspects) < 1.1 and max(aspects) > 1.9  # square to long boxes
+    # masses and frictions of train objects span the mixed suites' ranges
+    from vfmpc.eval.make_suites import MIXED_FRICTION, MIXED_MASS
+
+    mass = np.array([o.mass for o in samples["train"]])
+    friction = np.array([o.friction for o in samples["train"]])
+    assert mass.min() < MIXED_MASS[0] and mass.max() > MIXED_MASS[1]
+    assert friction.min() < MIXED_FRICTION[0] and friction.max() > MIXED_FRICTION[1]
     assert lib.classify_object("box", np.array([0.03, 0.03, 0.02]), np.array([0.1, 0.3, 0.9, 1])) is None
+    # a novel shape in a train colour, and a bright colour in neither family's hues
+    assert lib.classify_object("T", np.array([0.04, 0.04, 0.012, 0.02]), np.array([0.3, 0.3, 0.3, 1])) is None
+    assert lib.colour_family(np.array([0.1, 0.9, 0.8])) is None  # bright green-cyan, hue 0.48

@@ -21,10 +21,19 @@ shape         size                     geometry (body frame)
 
 Families (disjoint by construction, checked by :func:`classify_object`):
 
-* ``train``: boxes with aspect ratio hx/hy <= 1.8, cylinders, L shapes; hues in [0.00, 0.42]
-  (red, orange, yellow, green).
-* ``novel``: elongated boxes (aspect >= 2.5), capsules, T shapes; hues in [0.50, 0.90]
-  (cyan, blue, violet, magenta).
+* ``train``: boxes with footprint aspect hx/hy in [1, 2.2] (flat to tall), cylinders, L shapes
+  of varied arm thickness; three colour kinds: warm (hue in [0.00, 0.42], any saturation and
+  brightness), grey (saturation <= 0.3, dark or light but never the table's grey) and dark
+  (any hue, brightness <= 0.45); masses 0.04-0.45 kg, frictions 0.25-1.05, so that the
+  ``mixed`` suites' ranges (0.05-0.4 kg, 0.3-1.0) lie inside.
+* ``novel``: elongated boxes (aspect >= 2.5), capsules, T shapes; bright saturated colours with
+  hues in [0.50, 0.90] (cyan, blue, violet, magenta): saturation >= 0.55 and brightness >= 0.55.
+
+A colour is the train family's when its hue is warm, or it is grey (saturation <= 0.32), or
+dark (brightness <= 0.47); it is the novel family's when its hue is in the novel interval with
+saturation >= 0.55 and brightness >= 0.55. Those sets do not meet, so no object is both, and
+the novel family's sampler is unchanged (the committed ``default``/``tune`` suites are drawn
+from it).
 """
 from __future__ import annotations
 
@@ -41,9 +50,21 @@ FAMILIES: tuple[str, ...] = ("train", "novel")
 FAMILY_HUES: dict[str, tuple[float, float]] = {"train": (0.0, 0.42), "novel": (0.50, 0.90)}
 FAMILY_SHAPES: dict[str, tuple[str, ...]] = {"train": ("box", "cylinder", "L"),
                                              "novel": ("box", "capsule", "T")}
-TRAIN_BOX_MAX_ASPECT = 1.8
+TRAIN_BOX_MAX_ASPECT = 2.2
 NOVEL_BOX_MIN_ASPECT = 2.5
-MIN_SATURATION = 0.55  # objects are saturated colours; table, walls and pusher are grey
+MIN_SATURATION = 0.55  # novel objects are saturated colours
+MIN_VALUE = 0.55  # ... and bright ones
+# Train colours outside the warm hues: grey (low saturation) or dark (low brightness). The
+# classifier's bounds sit a little outside the sampler's so that rounded colours stay inside.
+GREY_MAX_SATURATION = 0.32
+DARK_MAX_VALUE = 0.47
+# Grey train objects avoid the table's grey (value 0.42) and the pusher's white (0.93).
+GREY_VALUE_BANDS = ((0.12, 0.30), (0.58, 0.85))
+TRAIN_COLOUR_KINDS = ("warm", "grey", "dark")
+TRAIN_COLOUR_PROBS = (0.5, 0.25, 0.25)
+# Mass (kg) and friction ranges the train family samples; they contain the evaluation ranges.
+TRAIN_MASS = (0.04, 0.45)
+TRAIN_FRICTION = (0.25, 1.05)
 
 # Rotation taking the capsule's local z axis onto the body x axis (90 degrees about y).
 CAPSULE_QUAT = np.array([np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0])
@@ -201,6 +222,18 @@ def rgb_hue_saturation(rgb: np.ndarray) -> tuple[float, float]:
     return h, s
 
 
+def colour_family(rgb: np.ndarray) -> str | None:
+    """The family ("train" / "novel") whose colour set holds ``rgb``, or None."""
+    h, s, v = colorsys.rgb_to_hsv(*[float(c) for c in rgb[:3]])
+    lo, hi = FAMILY_HUES["novel"]
+    if lo - 1e-6 <= h <= hi + 1e-6 and s >= MIN_SATURATION - 1e-6 and v >= MIN_VALUE - 1e-6:
+        return "novel"
+    lo, hi = FAMILY_HUES["train"]
+    if lo - 1e-6 <= h <= hi + 1e-6 or s <= GREY_MAX_SATURATION + 1e-6 or v <= DARK_MAX_VALUE + 1e-6:
+        return "train"
+    return None
+
+
 def _box_aspect(size: np.ndarray) -> float:
     return float(max(size[0], size[1]) / min(size[0], size[1]))
 
@@ -211,12 +244,9 @@ def classify_object(shape: str, size: np.ndarray, rgba: np.ndarray) -> str | Non
     An object belongs to a family when both its shape (kind and proportions) and its colour
     (hue interval, saturation) are the family's."""
     size = np.asarray(size, dtype=np.float64)
-    hue, saturation = rgb_hue_saturation(np.asarray(rgba))
+    colours = colour_family(np.asarray(rgba))
     for family in FAMILIES:
-        lo, hi = FAMILY_HUES[family]
-        if not (lo - 1e-6 <= hue <= hi + 1e-6 and saturation >= MIN_SATURATION - 1e-6):
-            continue
-        if shape not in FAMILY_SHAPES[family]:
+        if colours != family or shape not in FAMILY_SHAPES[family]:
             continue
         if shape == "box":
             aspect = _box_aspect(size)
@@ -237,26 +267,53 @@ class SampledObject:
     friction: float
 
 
+def _train_colour(rng: np.random.Generator) -> tuple[float, float, float]:
+    u = rng.uniform
+    kind = TRAIN_COLOUR_KINDS[int(rng.choice(len(TRAIN_COLOUR_KINDS), p=TRAIN_COLOUR_PROBS))]
+    if kind == "warm":
+        lo, hi = FAMILY_HUES["train"]
+        return colorsys.hsv_to_rgb(u(lo, hi), u(0.35, 1.0), u(0.5, 1.0))
+    if kind == "grey":
+        lo, hi = GREY_VALUE_BANDS[int(rng.integers(len(GREY_VALUE_BANDS)))]
+        return colorsys.hsv_to_rgb(u(0.0, 1.0), u(0.0, 0.3), u(lo, hi))
+    return colorsys.hsv_to_rgb(u(0.0, 1.0), u(0.3, 1.0), u(0.12, 0.45))
+
+
+def _sample_train_object(rng: np.random.Generator) -> SampledObject:
+    u = rng.uniform
+    shape = str(rng.choice(FAMILY_SHAPES["train"]))
+    if shape == "box":
+        short = u(0.016, 0.042)
+        long_ = min(short * u(1.0, TRAIN_BOX_MAX_ASPECT), 0.06)
+        hx, hy = (long_, short) if rng.random() < 0.5 else (short, long_)
+        size = [hx, hy, u(0.01, 0.035)]
+    elif shape == "cylinder":
+        size = [u(0.016, 0.042), u(0.01, 0.035)]
+    else:  # L
+        t = u(0.009, 0.02)
+        size = [u(0.03, 0.06), u(0.03, 0.06), t, u(0.012, 0.03)]
+    rgb = _train_colour(rng)
+    return SampledObject(shape=shape, size=np.asarray(size, dtype=np.float64),
+                         rgba=np.array([*rgb, 1.0]), mass=float(u(*TRAIN_MASS)),
+                         friction=float(u(*TRAIN_FRICTION)))
+
+
 def sample_object(rng: np.random.Generator, family: str) -> SampledObject:
     """One random object of ``family`` (shape kind, proportions, colour, mass, friction)."""
     if family not in FAMILIES:
         raise ValueError(f"object_family: must be one of {FAMILIES}, got {family!r}")
+    if family == "train":
+        return _sample_train_object(rng)
+    # The novel sampler's draws are those the committed default/tune/rotate suites came from.
     shape = str(rng.choice(FAMILY_SHAPES[family]))
     u = rng.uniform
-    if shape == "box" and family == "train":
-        short = u(0.022, 0.04)
-        long_ = short * u(1.0, TRAIN_BOX_MAX_ASPECT)
-        hx, hy = (long_, short) if rng.random() < 0.5 else (short, long_)
-        size = [hx, hy, u(0.015, 0.03)]
-    elif shape == "box":
+    if shape == "box":
         short = u(0.014, 0.02)
         long_ = short * u(NOVEL_BOX_MIN_ASPECT, 3.5)
         size = [long_, short, u(0.012, 0.025)]
-    elif shape == "cylinder":
-        size = [u(0.022, 0.04), u(0.015, 0.03)]
     elif shape == "capsule":
         size = [u(0.016, 0.025), u(0.025, 0.045)]
-    else:  # L or T
+    else:  # T
         t = u(0.011, 0.016)
         size = [u(0.035, 0.055), u(0.035, 0.052), t, u(0.015, 0.025)]
     lo, hi = FAMILY_HUES[family]
