@@ -208,3 +208,60 @@ def test_cli_speed_must_be_a_range_in_unit_interval(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(["collect", "--out", str(tmp_path), "--speed", bad, "--no-progress"])
         assert "--speed" in capsys.readouterr().err
+
+
+def test_straight_pushes_are_a_seeded_share_of_episodes_and_part_of_the_settings(tmp_path):
+    base = CollectConfig(episodes=12, steps=6, seed=5, image_size=32, episodes_per_shard=4)
+    mixed = CollectConfig(**{**base.__dict__, "through_share": 0.5})
+    collect(base, tmp_path / "random", workers=1, progress=False)
+    collect(mixed, tmp_path / "mixed", workers=1, progress=False)
+    assert "through_share" not in json.loads((tmp_path / "random" / "collection.json").read_text())
+    assert json.loads((tmp_path / "mixed" / "collection.json").read_text())["through_share"] == 0.5
+    data = read_all(tmp_path / "mixed")
+    straight = np.concatenate([arrays["straight_push"] for arrays, _ in data.values()])
+    actions = np.concatenate([arrays["actions"] for arrays, _ in data.values()])
+    assert 0 < straight.sum() < straight.size
+    assert not np.concatenate([a["straight_push"] for a, _ in read_all(tmp_path / "random").values()]).any()
+    # a straight push keeps one direction (noise 0.05 per axis); random pushes turn
+    def turn(a):
+        unit = a / np.linalg.norm(a, axis=-1, keepdims=True)
+        return np.degrees(np.arccos(np.clip((unit[:, 1:] * unit[:, :-1]).sum(-1), -1, 1)))
+    assert np.median(turn(actions[straight])) < 10.0 < np.median(turn(actions[~straight]))
+    # the draw is seeded: a second run of the same settings writes the same shards
+    collect(mixed, tmp_path / "again", workers=1, progress=False)
+    assert_same_collection(tmp_path / "mixed", tmp_path / "again")
+    with pytest.raises(ValueError, match="through_share"):
+        CollectConfig(**{**base.__dict__, "through_share": 1.5}).validate()
+
+
+def test_cli_through_share_must_be_a_share(tmp_path, capsys):
+    from vfmpc.cli import main
+
+    for bad in ("-0.1", "1.2", "x"):
+        with pytest.raises(SystemExit):
+            main(["collect", "--out", str(tmp_path), "--through-share", bad, "--no-progress"])
+        assert "--through-share" in capsys.readouterr().err
+
+
+def test_straight_pusher_drives_through_the_nearest_object():
+    from vfmpc.data.pushes import StraightPusher, moved_objects
+    from vfmpc.sim import PushEnv
+
+    env = PushEnv(image_size=32, num_objects=(1, 1))
+    try:
+        scene = {"robot": 0, "pusher": [-0.08, 0.0], "objects": [
+            {"shape": "box", "size": [0.03, 0.03, 0.02], "pos": [0.0, 0.0], "rgba": [0.8, 0.2, 0.1, 1],
+             "mass": 0.1, "friction": 0.6}]}
+        _, info = env.reset(seed=0, options={"scene": scene})
+        start = info["object_poses"].copy()
+        policy = StraightPusher(np.random.default_rng(0), speed=(0.4, 0.4), offset=0.0)
+        for _ in range(8):
+            action = policy.action(env)
+            _, _, _, _, info = env.step(action)
+        assert action[0] > 0.3 and abs(action[1]) < 0.2  # towards +x, through the box's centre
+        assert moved_objects(start, info["object_poses"]).all()
+        assert info["object_poses"][0, 0] > 0.005  # pushed along +x
+        with pytest.raises(ValueError, match="speed"):
+            StraightPusher(np.random.default_rng(0), speed=(0.6, 0.2))
+    finally:
+        env.close()

@@ -48,6 +48,7 @@ def _pack_shard(cfg: CollectConfig, episodes: list[dict[str, Any]], indices: ran
         "object_friction": np.full((e, n_max), np.nan, dtype=np.float32),
         "object_poses": np.full((e, t + 1, n_max, 3), np.nan, dtype=np.float32),
         "object_moved": np.stack([ep["moved"] for ep in episodes]).astype(bool),
+        "straight_push": np.array([ep["straight"] for ep in episodes], dtype=bool),
     }
     for i, ep in enumerate(episodes):
         for j, obj in enumerate(ep["scene"].objects):
@@ -200,6 +201,16 @@ def _speed(text: str) -> tuple[float, float]:
     return parts[0], parts[1]
 
 
+def _share(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from exc
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder for the shards")
     parser.add_argument("--episodes", type=int, default=200)
@@ -219,6 +230,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed", type=_speed, default=DEFAULT_SPEED,
                         help="LO-HI: each step's move is scaled by a factor drawn from this "
                              "range (default 0.6-1.0)")
+    parser.add_argument("--through-share", type=_share, default=0.0,
+                        help="share of episodes that are one straight push through the object "
+                             "nearest the pusher, at one speed (default 0: all random pushes)")
     parser.add_argument("--preview", action="store_true",
                         help="only write OUT/preview.png, a contact sheet of sample frames "
                              "(train and novel objects, several robot ids)")
@@ -237,7 +251,7 @@ def run(args: argparse.Namespace) -> int:
                         family=args.objects, image_size=args.image_size,
                         num_objects=tuple(args.num_objects),
                         episodes_per_shard=args.episodes_per_shard, num_robots=args.robots,
-                        lift=args.lift, speed=tuple(args.speed))
+                        lift=args.lift, speed=tuple(args.speed), through_share=args.through_share)
     try:
         totals = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress)
     except BrokenProcessPool as exc:

@@ -31,6 +31,8 @@ class CollectConfig:
     num_robots: int = 10
     lift: bool = False
     speed: tuple[float, float] = DEFAULT_SPEED  # RandomPusher's per-step speed range
+    # Share of episodes that are one straight push through an object (StraightPusher).
+    through_share: float = 0.0
 
     def validate(self) -> None:
         from vfmpc.sim.objects import FAMILIES
@@ -42,7 +44,8 @@ class CollectConfig:
                   ("num_robots", self.num_robots >= 1),
                   ("num_objects", 1 <= self.num_objects[0] <= self.num_objects[1]
                    <= MAX_OBJECTS_PER_SCENE),
-                  ("speed", len(self.speed) == 2 and 0.0 <= self.speed[0] <= self.speed[1] <= 1.0)]
+                  ("speed", len(self.speed) == 2 and 0.0 <= self.speed[0] <= self.speed[1] <= 1.0),
+                  ("through_share", 0.0 <= self.through_share <= 1.0)]
         for name, ok in checks:
             if not ok:
                 raise ValueError(f"{name}: invalid value {getattr(self, name)!r}")
@@ -63,6 +66,8 @@ class CollectConfig:
         d["speed"] = [float(v) for v in self.speed]
         if tuple(d["speed"]) == DEFAULT_SPEED:
             del d["speed"]  # manifests written before the setting existed stay valid
+        if d["through_share"] == 0.0:
+            del d["through_share"]
         return d
 
 
@@ -81,7 +86,7 @@ def run_episode(env, cfg: CollectConfig, index: int, robot: int | None = None
                 ) -> dict[str, Any]:
     """One random-push episode, identical for a given (seed, index) wherever it runs;
     ``robot`` overrides the seeded camera id (previews only)."""
-    from vfmpc.data.pushes import RandomPusher, moved_objects
+    from vfmpc.data.pushes import RandomPusher, StraightPusher, moved_objects
     from vfmpc.sim.scene import sample_scene
 
     for attempt in range(MAX_ATTEMPTS):
@@ -91,10 +96,12 @@ def run_episode(env, cfg: CollectConfig, index: int, robot: int | None = None
         drawn_robot = int(rng.integers(cfg.num_robots))
         robot = drawn_robot if robot is None else robot
         n = int(rng.integers(cfg.num_objects[0], cfg.num_objects[1] + 1))
+        # Drawn only when asked for, so that collections without straight pushes stay the same.
+        straight = cfg.through_share > 0 and bool(rng.random() < cfg.through_share)
         scene = sample_scene(rng, cfg.family, n, robot,
-                             pusher_near_object_prob=PUSHER_NEAR_OBJECT_PROB)
+                             pusher_near_object_prob=1.0 if straight else PUSHER_NEAR_OBJECT_PROB)
         obs, info = env.reset(seed=seed_value, options={"scene": scene})
-        policy = RandomPusher(rng, speed=cfg.speed)
+        policy = StraightPusher(rng) if straight else RandomPusher(rng, speed=cfg.speed)
         images = [obs["image"]]
         states = [obs["state"]]
         poses = [info["object_poses"]]
@@ -116,5 +123,6 @@ def run_episode(env, cfg: CollectConfig, index: int, robot: int | None = None
                               for t in range(cfg.steps)])
             return {"images": np.stack(images), "actions": np.stack(actions),
                     "states": np.stack(states), "robot": robot, "seed": seed_value,
-                    "object_poses": poses_arr, "moved": moved, "scene": scene}
+                    "object_poses": poses_arr, "moved": moved, "scene": scene,
+                    "straight": straight}
     raise RuntimeError(f"episode {index}: an object left the table in {MAX_ATTEMPTS} attempts")

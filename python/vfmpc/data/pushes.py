@@ -83,3 +83,75 @@ class RandomPusher:
             lift = 1.0 if self.rng.random() < self.lift_prob else -1.0
             action = np.append(action, np.clip(lift + self.rng.normal(0.0, 0.2), -1.0, 1.0))
         return action.astype(np.float32)
+
+
+class StraightPusher:
+    """One straight push through an object per episode; ``action(env)`` as ``RandomPusher``.
+
+    At the first step it picks the object nearest the pusher and a point on it (its centre
+    shifted sideways by up to ``offset`` of its footprint radius, so that some pushes turn the
+    object), then drives along the line from the pusher through that point: at full speed while
+    it is more than ``approach`` metres from the object's footprint circle, then at one speed
+    drawn from ``speed`` for the rest of the episode, with a little noise. These are the moves a planner
+    makes (steady, mostly within its half-range box, the pusher behind the object), which the
+    random pushes, re-aimed every step, seldom contain.
+    """
+
+    def __init__(self, rng: np.random.Generator, speed: tuple[float, float] = (0.15, 0.7),
+                 offset: float = 0.6, action_noise: float = 0.05, approach: float = 0.012) -> None:
+        lo, hi = speed
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"speed: expected 0 <= LO <= HI <= 1, got {speed!r}")
+        if not 0.0 <= offset <= 1.0:
+            raise ValueError(f"offset: expected a share of the radius in [0, 1], got {offset!r}")
+        self.rng = rng
+        self.speed = (float(lo), float(hi))
+        self.offset = float(offset)
+        self.action_noise = float(action_noise)
+        self.approach = float(approach)
+        self._direction: np.ndarray | None = None
+        self._push_speed = 0.0
+        self._target: tuple[np.ndarray, float] | None = None  # aim point, footprint radius
+
+    def reset(self) -> None:
+        self._direction = None
+        self._target = None
+
+    def _aim(self, env) -> np.ndarray:
+        from vfmpc.sim.objects import footprint_radius
+
+        rng = self.rng
+        pusher = env.pusher_target[:2]
+        poses = env.object_poses()
+        if len(poses) == 0:
+            direction = rng.normal(size=2)
+            self._target = None
+        else:
+            nearest = int(np.argmin(np.linalg.norm(poses[:, :2] - pusher, axis=1)))
+            spec = env.scene.objects[nearest]
+            direction = poses[nearest, :2] - pusher
+            dist = float(np.linalg.norm(direction))
+            direction = direction / dist if dist > 1e-6 else rng.normal(size=2)
+            side = np.array([-direction[1], direction[0]])
+            lateral = rng.uniform(-self.offset, self.offset) * footprint_radius(spec.shape, spec.size)
+            direction = poses[nearest, :2] + lateral * side - pusher
+            self._target = (poses[nearest, :2].copy(), footprint_radius(spec.shape, spec.size))
+        return direction / max(float(np.linalg.norm(direction)), 1e-9)
+
+    def action(self, env) -> np.ndarray:
+        from vfmpc.sim.scene import PUSHER_RADIUS
+
+        if self._direction is None:
+            self._direction = self._aim(env)
+            self._push_speed = self.rng.uniform(*self.speed)
+        speed = self._push_speed
+        if self._target is not None:
+            centre, radius = self._target
+            gap = float(np.linalg.norm(env.pusher_target[:2] - centre)) - radius - PUSHER_RADIUS
+            if gap > self.approach:
+                speed = max(speed, min(1.0, gap / env.max_step))
+        action = np.clip(self._direction * speed + self.rng.normal(0.0, self.action_noise, size=2),
+                         -1.0, 1.0)
+        if env.lift:
+            action = np.append(action, -1.0)
+        return action.astype(np.float32)

@@ -20,6 +20,8 @@ dataset                dtype, shape            meaning
 ``object_friction``    float32 [E, N]          sliding friction; NaN pad
 ``object_poses``       float32 [E, T+1, N, 3]  (x, y, yaw) per frame; NaN pad
 ``object_moved``       bool [E, T]             an object moved during step t
+``straight_push``      bool [E]                a straight push through an object (``collect
+                                               --through-share``), else random pushes
 ``scenes``             str [E]                 the initial Scene as JSON (Scene.to_dict)
 =====================  ======================  ==========================================
 
