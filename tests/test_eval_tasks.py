@@ -96,18 +96,31 @@ def test_load_tasks_reports_missing_files_and_bad_json(tmp_path):
     assert load_tasks(good).name == "mine"
 
 
-@pytest.mark.parametrize("name", ["default", "tune"])
+@pytest.mark.parametrize("name", ["default", "tune", "mixed", "mixed_tune"])
 def test_push_suites_match_their_specification(env, name):
-    """10 novel-object pushes, 4-6 px from the goal, the pusher 5-8 cm behind the object
-    w.r.t. the goal direction (within 40 degrees); "tune" is built the same way."""
+    """10 pushes, 4-6 px from the goal, the pusher 5-8 cm behind the object w.r.t. the goal
+    direction (within 40 degrees); "tune" is built like "default" (novel objects), "mixed" and
+    "mixed_tune" of train- and novel-family objects with 1-2 distractors."""
+    from vfmpc.eval.make_suites import MIXED_FRICTION, MIXED_MASS
     from vfmpc.sim import classify_object
 
     suite = load_tasks(name)
     assert suite.name == name and len(suite.tasks) == 10 and suite.image_size == 64
     assert len({t.robot for t in suite.tasks}) == 10
+    mixed = name.startswith("mixed")
+    families = []
     for task in suite.tasks:
         for obj in task.objects:
-            assert classify_object(obj["shape"], np.asarray(obj["size"]), np.asarray(obj["rgba"])) == "novel"
+            family = classify_object(obj["shape"], np.asarray(obj["size"]), np.asarray(obj["rgba"]))
+            assert family == "novel" or (mixed and family == "train"), (task.name, obj)
+            assert obj["shape"] != "capsule"
+            if mixed:
+                assert MIXED_MASS[0] <= obj["mass"] <= MIXED_MASS[1]
+                assert MIXED_FRICTION[0] <= obj["friction"] <= MIXED_FRICTION[1]
+        families.append(classify_object(task.objects[0]["shape"], np.asarray(task.objects[0]["size"]),
+                                        np.asarray(task.objects[0]["rgba"])))
+        if mixed:
+            assert 2 <= len(task.objects) <= 3, task.name
         env.reset(seed=task.seed, options={"scene": task.scene()})
         start, goals = task.resolve(env, 64)
         distance = float(np.linalg.norm(goals - start))
@@ -120,10 +133,15 @@ def test_push_suites_match_their_specification(env, name):
         assert 0.05 - 1e-3 <= np.linalg.norm(behind) <= 0.08 + 1e-3, task.name
         cos = behind @ direction / np.linalg.norm(behind) / np.linalg.norm(direction)
         assert math.degrees(math.acos(np.clip(cos, -1, 1))) <= 40.5, task.name
+    if mixed:  # targets of both families, and objects' masses over most of the range
+        assert set(families) == {"train", "novel"}
+        masses = [o["mass"] for t in suite.tasks for o in t.objects]
+        assert max(masses) - min(masses) > 0.5 * (MIXED_MASS[1] - MIXED_MASS[0])
 
 
-def test_tune_suite_is_disjoint_from_the_test_suite():
-    default, tune = load_tasks("default"), load_tasks("tune")
+@pytest.mark.parametrize("test,tune", [("default", "tune"), ("mixed", "mixed_tune")])
+def test_tune_suite_is_disjoint_from_the_test_suite(test, tune):
+    default, tune = load_tasks(test), load_tasks(tune)
     scenes = {json.dumps(t.objects, sort_keys=True) for t in default.tasks}
     assert not scenes & {json.dumps(t.objects, sort_keys=True) for t in tune.tasks}
 
@@ -146,5 +164,5 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
     from vfmpc.eval.tasks import TASKS_DIR
 
     assert main(["--out", str(tmp_path)]) == 0
-    for name in ("default", "rotate", "tune"):
+    for name in ("default", "rotate", "tune", "mixed", "mixed_tune"):
         assert (tmp_path / f"{name}.json").read_text() == (TASKS_DIR / f"{name}.json").read_text()

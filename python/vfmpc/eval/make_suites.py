@@ -16,10 +16,18 @@ from the long side near the end that has to move, on the side the rotation pushe
 
 ``tune`` — 10 more tasks built exactly like ``default`` from another seed: choose controller
 settings on it, so that ``default`` stays a held-out test.
+
+``mixed`` — 10 pushes built like ``default`` (pusher behind the object, goal 4–6 px away) of
+objects of every kind a user may put in the bin: the target is drawn from the train or the
+novel family with equal odds (no capsules), its mass from 0.05–0.4 kg and its friction from
+0.3–1.0 whatever its family, with one or two distractors drawn the same way.
+``mixed_tune`` — 10 more drawn like ``mixed`` from another seed, for choosing checkpoints and
+settings (report on ``mixed``).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -32,9 +40,16 @@ from vfmpc.eval.tasks import TASKS_DIR, parse_tasks
 
 IMAGE_SIZE = 64
 STEPS = 15
-SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017}
-# Suites built by _push_task (the others by _rotate_task).
-PUSH_SUITES = ("default", "tune")
+SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017, "mixed": 9017, "mixed_tune": 11017}
+# Suites built by _push_task (the others by _rotate_task), and those of them with mixed objects.
+PUSH_SUITES = ("default", "tune", "mixed", "mixed_tune")
+MIXED_SUITES = ("mixed", "mixed_tune")
+MIXED_MASS = (0.05, 0.4)  # kg
+MIXED_FRICTION = (0.3, 1.0)
+MIXED_DISTRACTORS = (1, 2)
+# Distractor gaps (m) beyond the target's footprint circle and between objects: close enough
+# to be clutter in a 0.36 m bin (the default suites' 0.06 + 0.04 seldom leaves room).
+MIXED_CLEARANCE = (0.02, 0.015)
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 
 
@@ -71,16 +86,33 @@ def _sample_target(rng: np.random.Generator, elongated: bool) -> Any:
         return sampled
 
 
-def _distractor(rng: np.random.Generator, avoid: list[tuple[np.ndarray, float]]) -> tuple[Any, np.ndarray, float] | None:
+def _sample_mixed(rng: np.random.Generator) -> Any:
+    """A train- or novel-family object (equal odds, no capsules) with a mass and friction drawn
+    from the mixed suites' ranges."""
+    from vfmpc.sim import objects as lib
+
+    while True:
+        sampled = lib.sample_object(rng, "train" if rng.random() < 0.5 else "novel")
+        if sampled.shape != "capsule":
+            return dataclasses.replace(sampled, mass=float(rng.uniform(*MIXED_MASS)),
+                                       friction=float(rng.uniform(*MIXED_FRICTION)))
+
+
+def _sample_novel(rng: np.random.Generator) -> Any:
+    return _sample_target(rng, elongated=False)
+
+
+def _distractor(rng: np.random.Generator, avoid: list[tuple[np.ndarray, float]],
+                sample: Any = _sample_novel, gap: float = 0.04) -> tuple[Any, np.ndarray, float] | None:
     from vfmpc.sim import objects as lib
     from vfmpc.sim.scene import BIN_HALF
 
-    sampled = _sample_target(rng, elongated=False)
+    sampled = sample(rng)
     radius = lib.footprint_radius(sampled.shape, sampled.size)
     for _ in range(200):
         lim = BIN_HALF - radius - 0.01
         pos = rng.uniform(-lim, lim, 2)
-        if all(np.linalg.norm(pos - p) > radius + r + 0.04 for p, r in avoid):
+        if all(np.linalg.norm(pos - p) > radius + r + gap for p, r in avoid):
             return sampled, pos, float(rng.uniform(-math.pi, math.pi))
     return None
 
@@ -127,9 +159,13 @@ def _pixel_offset_along(env: Any, point: np.ndarray, direction: np.ndarray, pixe
 
 
 def _place(env: Any, rng: np.random.Generator, index: int, target: Any, pos: np.ndarray, yaw: float,
-           half: tuple[float, float], pusher: np.ndarray) -> dict[str, Any] | None:
-    """The scene of a candidate task (target, a distractor, the pusher), with ``env`` reset
-    to it; None when the pusher is out of range or touches the target."""
+           half: tuple[float, float], pusher: np.ndarray, sample: Any = _sample_novel,
+           distractors: int = 1, clearance: tuple[float, float] = (0.06, 0.04)) -> dict[str, Any] | None:
+    """The scene of a candidate task (target, ``distractors`` others drawn by ``sample``, the
+    pusher), with ``env`` reset to it; None when the pusher is out of range or touches the
+    target. A distractor keeps ``clearance[0]`` + ``clearance[1]`` metres from the target's
+    footprint circle and ``clearance[1]`` from the others; where it does not fit in 200 draws it
+    is left out (with the default clearance most ``default`` and ``tune`` tasks have none)."""
     from vfmpc.sim import objects as lib
     from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
 
@@ -138,9 +174,12 @@ def _place(env: Any, rng: np.random.Generator, index: int, target: Any, pos: np.
     if _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + _CLEARANCE:
         return None
     objects = [_object_dict(target, pos, yaw)]
-    extra = _distractor(rng, [(pos, lib.footprint_radius(target.shape, target.size) + 0.06), (pusher, 0.03)])
-    if extra is not None:
-        objects.append(_object_dict(*extra))
+    avoid = [(pos, lib.footprint_radius(target.shape, target.size) + clearance[0]), (pusher, 0.03)]
+    for _ in range(distractors):
+        extra = _distractor(rng, avoid, sample, clearance[1])
+        if extra is not None:
+            objects.append(_object_dict(*extra))
+            avoid.append((extra[1], lib.footprint_radius(extra[0].shape, extra[0].size)))
     scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
     env.reset(seed=index, options={"scene": scene})
     if not _unoccluded(env, scene, index):
@@ -148,12 +187,13 @@ def _place(env: Any, rng: np.random.Generator, index: int, target: Any, pos: np.
     return scene
 
 
-def _push_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
+def _push_task(env: Any, rng: np.random.Generator, index: int, mixed: bool = False) -> dict[str, Any]:
     from vfmpc.sim import objects as lib
     from vfmpc.sim.scene import PUSHER_RADIUS
 
+    sample = _sample_mixed if mixed else _sample_novel
     while True:
-        target = _sample_target(rng, elongated=False)
+        target = sample(rng)
         pos = rng.uniform(-0.06, 0.06, 2)
         yaw = float(rng.uniform(-math.pi, math.pi))
         half = lib.footprint_half_extents(target.shape, target.size)
@@ -167,7 +207,9 @@ def _push_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]
         path = [pusher + d * direction for d in np.linspace(0.0, 0.1, 41)]
         if min(_footprint_gap(p, pos, yaw, half) for p in path) > PUSHER_RADIUS - 0.004:
             continue
-        scene = _place(env, rng, index, target, pos, yaw, half, pusher)
+        distractors = int(rng.integers(MIXED_DISTRACTORS[0], MIXED_DISTRACTORS[1] + 1)) if mixed else 1
+        scene = _place(env, rng, index, target, pos, yaw, half, pusher, sample, distractors,
+                       MIXED_CLEARANCE if mixed else (0.06, 0.04))
         if scene is None:
             continue
         point = env.body_point(0, [0.0, 0.0])
@@ -243,6 +285,11 @@ DESCRIPTIONS = {
     "settings (report on 'default'); generated by python -m vfmpc.eval.make_suites",
     "rotate": "10 two-pixel tasks turning an elongated novel object 35-55 deg about its centre; "
     "generated by python -m vfmpc.eval.make_suites",
+    "mixed": "10 pushes drawn like 'default' of train- or novel-family objects (no capsules), mass "
+    "0.05-0.4 kg, friction 0.3-1.0, with 1-2 distractors of the same kinds; "
+    "generated by python -m vfmpc.eval.make_suites",
+    "mixed_tune": "10 pushes drawn like 'mixed' from another seed, for choosing checkpoints and "
+    "settings (report on 'mixed'); generated by python -m vfmpc.eval.make_suites",
 }
 
 
@@ -252,8 +299,10 @@ def make_suite(name: str, count: int = 10) -> dict[str, Any]:
     rng = np.random.default_rng(SUITE_SEEDS[name])
     env = PushEnv(image_size=IMAGE_SIZE)
     try:
-        build = _push_task if name in PUSH_SUITES else _rotate_task
-        tasks = [build(env, rng, i) for i in range(count)]
+        if name in PUSH_SUITES:
+            tasks = [_push_task(env, rng, i, mixed=name in MIXED_SUITES) for i in range(count)]
+        else:
+            tasks = [_rotate_task(env, rng, i) for i in range(count)]
     finally:
         env.close()
     suite = {"image_size": IMAGE_SIZE, "description": DESCRIPTIONS[name], "tasks": tasks}
@@ -264,7 +313,7 @@ def make_suite(name: str, count: int = 10) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default=str(TASKS_DIR), help="folder for the suites' JSON files")
-    parser.add_argument("--suites", default="default,rotate,tune")
+    parser.add_argument("--suites", default=",".join(SUITE_SEEDS))
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

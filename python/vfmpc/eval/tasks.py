@@ -41,7 +41,7 @@ from vfmpc.control.tracking import DesignatedPoint, ground_truth_pixels
 __all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SUITES", "GOAL_TYPES"]
 
 TASKS_DIR = Path(__file__).with_name("tasks")
-BUILTIN_SUITES = ("default", "rotate", "tune")
+BUILTIN_SUITES = ("default", "rotate", "tune", "mixed", "mixed_tune")
 GOAL_TYPES = ("offset_px", "pixel", "world")
 _SUITE_FIELDS = ("image_size", "description", "tasks")
 _TASK_FIELDS = ("name", "seed", "robot", "steps", "pusher", "objects", "designated", "goals")
