@@ -285,3 +285,34 @@ def test_weighted_image_loss_by_hand():
     weights = torch.tensor([1.0] * 4 + [1 + w, 1, 1, 1])
     expected = (per_pixel * weights).sum() * 3 / ((weights.sum()) * 3)
     assert torch.allclose(weighted_image_loss(guess, still, w), expected)
+
+
+def test_more_masks_start_from_the_trained_models_prediction(tmp_path, train_set, val_set):
+    """init_from a model with fewer masks splits its channels (split_masks): the wider model's
+    first prediction is the trained one's up to the symmetry-breaking noise, and it trains on."""
+    from vfmpc.model.cdna import split_masks
+
+    base = tmp_path / "base"
+    train(base, CONFIG, settings(steps=4), train_set, val_set, progress=False)
+    trained = load_model(base / "model.pt")[0].eval()
+    wide = CDNAConfig(image_size=SIZE, width=0.25, num_masks=8)
+    batch = torch.utils.data.default_collate([val_set[i] for i in range(4)])
+    args = (batch["images"].float(), batch["states"].float(), batch["actions"].float())
+    for noise, tolerance in ((0.0, 1e-5), (1e-3, 1e-2)):
+        model = CDNA(wide)
+        model.load_state_dict(split_masks(trained.state_dict(), CONFIG, 8, torch.Generator().manual_seed(0), noise))
+        model.eval()
+        with torch.no_grad():
+            a, b = trained.rollout(*args), model.rollout(*args)
+        gap = max(float((x.image - y.image).abs().max()) for x, y in zip(a, b))
+        assert gap < tolerance, (noise, gap)
+        masks = b[0].masks
+        assert masks.shape[1] == 9 and torch.allclose(masks.sum(1), torch.ones(()), atol=1e-5)
+    train(tmp_path / "wide", wide, settings(steps=2, init_from=str(base / "model.pt")), train_set, val_set,
+          progress=False)
+    assert load_model(tmp_path / "wide" / "model.pt")[0].config.num_masks == 8
+    with pytest.raises(ValueError, match="num_masks"):
+        split_masks(trained.state_dict(), CONFIG, 3, torch.Generator())
+    with pytest.raises(CheckpointError, match="init_from"):  # fewer masks than the trained model
+        train(tmp_path / "narrow", CDNAConfig(image_size=SIZE, width=0.25, num_masks=3),
+              settings(steps=2, init_from=str(base / "model.pt")), train_set, val_set, progress=False)

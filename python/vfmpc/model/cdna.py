@@ -347,5 +347,40 @@ def ground_truth_count(batch: int, iteration: int, k: float) -> int:
     return int(round(batch * k / (k + math.exp(exponent))))
 
 
+def split_masks(state: dict[str, Tensor], config: CDNAConfig, num_masks: int,
+                generator: torch.Generator, noise: float = 1e-3) -> dict[str, Tensor]:
+    """The weights of a CDNA with ``num_masks`` masks that predicts what a trained one with
+    ``config.num_masks`` masks predicts (Net2Net-style, Chen et al. 2016), so that fine-tuning
+    starts from the trained model instead of from scratch.
+
+    Kernel channel ``c`` of the trained model is copied into new channels ``C + c``,
+    ``2C + c``, …; the copies share its mask logit less ``log(copies)``, so their masks sum to
+    the old mask and, with equal kernels, the prediction is unchanged. The copies' kernel
+    weights get Gaussian noise of ``noise`` × the weights' standard deviation so that they can
+    grow apart; the prediction then differs only by that noise. The identity channel is
+    untouched."""
+    old = config.num_masks
+    if config.transform != "cdna":
+        raise ValueError(f"num_masks: only a CDNA model has masks, this one is {config.transform!r}")
+    if not isinstance(num_masks, int) or num_masks < old:
+        raise ValueError(f"num_masks: must be an integer >= the trained model's {old}, got {num_masks!r}")
+    k2 = config.kernel_size ** 2
+    source = [c % old for c in range(num_masks)]  # new kernel channel -> trained channel
+    copies = torch.bincount(torch.tensor(source), minlength=old).to(torch.float32)
+    out = dict(state)
+    kw, kb = state["kernel_head.weight"], state["kernel_head.bias"]
+    rows = torch.cat([torch.arange(c * k2, (c + 1) * k2) for c in source])
+    new_kw, new_kb = kw[rows].clone(), kb[rows].clone()
+    scale = noise * float(kw.std())
+    new_kw[old * k2:] += scale * torch.randn(new_kw[old * k2:].shape, generator=generator)
+    out["kernel_head.weight"], out["kernel_head.bias"] = new_kw, new_kb
+    mw, mb = state["mask_head.weight"], state["mask_head.bias"]
+    channels = torch.tensor([0] + [c + 1 for c in source])
+    new_mb = mb[channels].clone()
+    new_mb[1:] -= torch.log(copies[torch.tensor(source)])
+    out["mask_head.weight"], out["mask_head.bias"] = mw[channels].clone(), new_mb
+    return out
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())

@@ -34,7 +34,8 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
-from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters, ground_truth_count
+from vfmpc.model.cdna import (CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters,
+                              ground_truth_count, split_masks)
 from vfmpc.model.checkpoint import (
     FORMAT,
     VERSION,
@@ -368,6 +369,12 @@ def train(
     if settings.init_from is not None and not resume:
         init_path = resolve_checkpoint(settings.init_from)
         init = read_checkpoint(init_path)
+        trained = init["config"]
+        if trained.num_masks < config.num_masks and dataclasses.replace(trained, num_masks=config.num_masks) == config:
+            # more masks than the trained model: start from its prediction (see split_masks)
+            gen = torch.Generator().manual_seed(derived_seed(settings.seed, 3))
+            init = {**init, "config": config,
+                    "model": split_masks(init["model"], trained, config.num_masks, gen)}
         _check_model_config(init, config, f"init_from: {init_path}")
         load_model_state(model, init["model"], init_path)  # copies into the tensors on `dev`
     if resume:
@@ -532,6 +539,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seq-len", type=int, default=10, help="frames per training sequence: 2 context + predicted (default 10)")
     parser.add_argument("--width", type=float, default=1.0, help="multiplier of the conv-LSTM widths 32,32,64,64,128,64,32")
     parser.add_argument("--transform", choices=("cdna", "dna"), default="cdna")
+    parser.add_argument("--num-masks", type=int, default=5,
+                        help="C, the CDNA's kernel-transformed copies (default 5); with --init from a "
+                        "model with fewer, its channels are split so training starts from its prediction")
     parser.add_argument("--kernel-norm", choices=("relu", "softmax"), default="relu")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--init", default=None, metavar="CHECKPOINT",
@@ -580,7 +590,7 @@ def run(args: argparse.Namespace) -> int:
                    if args.val_fraction > 0 else None)
         image_size, action_dim, state_dim = infer_model_dims(train_set)
         config = CDNAConfig(image_size=image_size, action_dim=action_dim, state_dim=state_dim, width=args.width,
-                            transform=args.transform, kernel_norm=args.kernel_norm)
+                            transform=args.transform, kernel_norm=args.kernel_norm, num_masks=args.num_masks)
         if ranks.main:
             print(f"vfmpc train: {len(train_set)} training sequences, {len(val_set) if val_set is not None else 0} "
                   f"validation, {count_parameters(CDNA(config))} parameters, {torch.get_num_threads()} threads, "
