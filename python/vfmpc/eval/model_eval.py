@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
+from vfmpc.eval.tasks import BUILTIN_SUITES
 from vfmpc.model.cdna import CDNA, CONTEXT_FRAMES
 from vfmpc.model.checkpoint import load_model
 from vfmpc.model.metrics import score_rollout
@@ -140,7 +141,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(with --tasks: a comma-separated list, scored on the same rollouts)")
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--data", help="directory of collected HDF5 shards: image scores (PSNR, SSIM)")
-    source.add_argument("--tasks", help="task file or built-in suite (default, rotate, tune): designated-pixel "
+    source.add_argument("--tasks", help=f"task file or built-in suite ({', '.join(BUILTIN_SUITES)}): designated-pixel "
                         "motion scores along scripted pushes (vfmpc.eval.motion)")
     parser.add_argument("--json", required=True, help="where to write the scores as JSON")
     parser.add_argument("--gif", default=None, help="directory for prediction GIFs (with --tasks: motion.png, "
