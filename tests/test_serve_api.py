@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import socket
 import threading
 import time
@@ -36,12 +37,38 @@ class SlowFailingModel:
         raise RuntimeError("the stand-in model cannot predict")
 
 
+class StillModel:
+    """A stand-in video model that predicts nothing moves (an identity kernel, one mask),
+    sleeping ``sleep_s`` per call and counting its calls."""
+
+    image_size = 64
+    action_dim = 2
+
+    def __init__(self, sleep_s: float = 0.0):
+        self.sleep_s = sleep_s
+        self.calls = 0
+
+    def predict_flows(self, images, states, actions):
+        from types import SimpleNamespace
+
+        self.calls += 1
+        time.sleep(self.sleep_s)
+        m, h, size = actions.shape[0], actions.shape[1], self.image_size
+        kernels = np.zeros((m, h, 1, 5, 5), np.float32)
+        kernels[..., 2, 2] = 1.0
+        masks = np.zeros((m, h, 2, size, size), np.float32)
+        masks[:, :, 0] = 1.0
+        return SimpleNamespace(images=np.zeros((m, h, size, size, 3), np.float32),
+                               states=np.zeros((m, h, 2), np.float32), kernels=kernels, masks=masks)
+
+
 @contextmanager
-def serving(sleep_s: float = 0.0, **app_options):
-    """The app on a free port of 127.0.0.1, served by uvicorn on a thread; yields a client."""
+def serving(sleep_s: float = 0.0, load=None, **app_options):
+    """The app on a free port of 127.0.0.1, served by uvicorn on a thread; yields a client
+    and the app. ``load`` gives the video model (default: a ``SlowFailingModel``)."""
     from vfmpc.serve.app import create_app
 
-    app = create_app(SUITE, lambda: SlowFailingModel(sleep_s), **app_options)
+    app = create_app(SUITE, load or (lambda: SlowFailingModel(sleep_s)), **app_options)
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
@@ -63,11 +90,11 @@ class Client:
     def __init__(self, base: str):
         self.base = base
 
-    def call(self, method: str, path: str, body=None, raw: bytes | None = None):
-        """(status, decoded JSON or bytes)."""
+    def call(self, method: str, path: str, body=None, raw: bytes | None = None, headers: dict | None = None):
+        """(status, decoded JSON or bytes); ``headers`` replace the default Content-Type."""
         data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
-        request = urllib.request.Request(self.base + path, data=data, method=method,
-                                         headers={"Content-Type": "application/json"})
+        headers = {"Content-Type": "application/json"} if headers is None else headers
+        request = urllib.request.Request(self.base + path, data=data, method=method, headers=headers)
         try:
             with urllib.request.urlopen(request, timeout=60) as response:
                 status, content, kind = response.status, response.read(), response.headers.get("Content-Type", "")
@@ -78,8 +105,8 @@ class Client:
     def get(self, path):
         return self.call("GET", path)
 
-    def post(self, path, body=None, raw=None):
-        return self.call("POST", path, body, raw)
+    def post(self, path, body=None, raw=None, headers=None):
+        return self.call("POST", path, body, raw, headers)
 
     def wait(self, episode_id: str, until=("done", "failed", "stopped"), timeout: float = 120.0) -> dict:
         deadline = time.monotonic() + timeout
@@ -100,7 +127,8 @@ def decode_png(data: bytes) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def client():
-    with serving(queue_size=4) as (c, _):
+    with serving(queue_size=4) as (c, app):
+        c.app = app
         yield c
 
 
@@ -225,6 +253,22 @@ BAD = [
     ({**GOOD, "scene": {"robot": 1, "pusher": [0, 0], "objects": [{"shape": "box"}]}}, "scene.objects[0]"),
     ({"scene": "random-novel-3", "method": "servo"}, "pixels:"),
     ([GOOD], "body:"),
+    # Only null or a missing field means "no options".
+    ({**GOOD, "options": []}, "options:"),
+    ({**GOOD, "options": ""}, "options:"),
+    ({**GOOD, "options": False}, "options:"),
+    ({**GOOD, "options": 0}, "options:"),
+    # A task dict's own steps are held to the same limit as the request's.
+    ({"scene": {**SUITE.tasks[1].to_dict(), "steps": 100_000}, "method": "initial"}, "scene.steps:"),
+    # The server's ceilings on the planner (SCHEDULE_LIMITS, PLAN_BUDGET).
+    ({**GOOD, "method": "visual_mpc", "options": {"horizon": 11}}, "options.horizon:"),
+    ({**GOOD, "method": "oracle_mpc", "options": {"horizon": 50}}, "options.horizon:"),
+    ({**GOOD, "method": "oracle_mpc", "options": {"first_samples": 201}}, "options.first_samples:"),
+    ({**GOOD, "method": "visual_mpc", "options": {"replan_samples": 1000}}, "options.replan_samples:"),
+    ({**GOOD, "method": "visual_mpc", "options": {"first_iterations": 11}}, "options.first_iterations:"),
+    ({**GOOD, "method": "oracle_mpc", "options": {"replan_iterations": 11}}, "options.replan_iterations:"),
+    ({**GOOD, "method": "oracle_mpc", "options": {"first_iterations": 10, "first_samples": 41}}, "options: first_iterations x"),
+    ({**GOOD, "method": "visual_mpc", "options": {"replan_iterations": 10, "replan_samples": 41}}, "options: replan_iterations x"),
 ]
 
 
@@ -233,6 +277,86 @@ def test_bad_input_is_a_400_naming_the_field(client, body, field):
     status, answer = client.post("/api/episodes", body)
     assert status == 400, answer
     assert answer["error"].startswith(field), answer["error"]
+
+
+# What the client sent, quoted as JSON (never True, None, NoneType or '3').
+MESSAGES = [
+    ({**GOOD, "steps": True}, "steps: expected an integer in [1, 100], got true"),
+    ({**GOOD, "steps": "3"}, 'steps: expected an integer in [1, 100], got "3"'),
+    ({**GOOD, "scene": None}, "scene: expected a scene name or a task dict, got null"),
+    ({**GOOD, "method": None}, "method: unknown method null;"),
+    ({**GOOD, "pixels": [[True, 3]]}, "pixels[0]: expected [row, col] (two finite numbers), got [true, 3]"),
+    ({**GOOD, "options": False}, "options: expected an object of option: value (or null), got false"),
+    ({**GOOD, "options": []}, "options: expected an object of option: value (or null), got []"),
+    ({**GOOD, "method": "visual_mpc", "options": {"cost": None}}, "options.cost: expected a number, true/false, a word or a list of numbers, got null"),
+    ([GOOD], "body: expected a JSON object, got array"),
+    ("push00", "body: expected a JSON object, got string"),
+    (None, "body: expected a JSON object, got null"),
+]
+
+
+@pytest.mark.parametrize("body,message", MESSAGES, ids=[m.split(":")[0] + str(i) for i, (_, m) in enumerate(MESSAGES)])
+def test_error_messages_quote_the_json_the_client_sent(client, body, message):
+    status, answer = client.post("/api/episodes", raw=json.dumps(body).encode())
+    assert status == 400 and answer["error"].startswith(message), answer
+    for python in ("True", "False", "None", "'"):
+        assert python not in answer["error"], answer["error"]
+
+
+def test_a_query_value_is_quoted_as_json(client):
+    _, created = client.post("/api/episodes", {**GOOD, "method": "initial"})
+    client.wait(created["id"])
+    status, answer = client.get(f"/api/episodes/{created['id']}/frames/0.png?scale=x")
+    assert status == 400 and answer["error"] == 'scale: expected an integer in [1, 16], got "x"'
+    status, answer = client.get("/api/episodes/nope")
+    assert status == 404 and answer["error"] == 'id: no episode "nope"'
+
+
+def test_null_steps_and_options_mean_the_defaults(client):
+    status, created = client.post("/api/episodes", {**GOOD, "method": "initial", "steps": None, "options": None})
+    assert status == 201, created
+    state = client.wait(created["id"])
+    assert state["status"] == "done" and state["steps"] == state["step"] == SUITE.tasks[0].steps
+
+
+def test_a_task_dict_with_too_many_steps_runs_with_a_smaller_steps(client):
+    scene = {**SUITE.tasks[1].to_dict(), "steps": 100_000}
+    status, answer = client.post("/api/episodes", {"scene": scene, "method": "initial"})
+    assert status == 400 and answer["error"].startswith("scene.steps: at most 100 steps"), answer
+    status, created = client.post("/api/episodes", {"scene": scene, "method": "initial", "steps": 2})
+    assert status == 201, created
+    assert client.wait(created["id"])["step"] == 2
+
+
+def test_a_suite_task_longer_than_the_step_limit_needs_a_smaller_steps():
+    from dataclasses import replace
+
+    from vfmpc.eval.tasks import TaskSuite
+    from vfmpc.serve.errors import BadInput
+    from vfmpc.serve.scenes import SceneCatalog
+
+    long = replace(SUITE.tasks[0], steps=500)
+    catalog = SceneCatalog(TaskSuite("long", SUITE.image_size, (long,)))
+    with pytest.raises(BadInput, match=r"^steps: at most 100 steps"):
+        catalog.episode_task(long.name, None, None, None)
+    assert catalog.episode_task(long.name, None, None, 7).steps == 7
+
+
+def test_the_planner_ceilings_are_published_and_the_largest_allowed_plan_is_accepted(client):
+    _, config = client.get("/api/config")
+    limits, budget = config["schedule_limits"], config["plan_budget"]
+    assert limits["horizon"] == 10 and limits["first_samples"] == 200 and budget == 1200
+    options = {"horizon": limits["horizon"], "first_samples": 40, "first_iterations": 3,
+               "replan_samples": 240, "replan_iterations": 1}
+    status, answer = client.post("/api/episodes", {**GOOD, "method": "visual_mpc", "options": options})
+    assert status == 400 and answer["error"].startswith("options.replan_samples: at most 200"), answer
+    options["replan_samples"] = 121
+    status, answer = client.post("/api/episodes", {**GOOD, "method": "visual_mpc", "options": options})
+    assert status == 400 and answer["error"].startswith("options: replan_iterations x replan_samples x horizon = 1 x 121 x 10 = 1210"), answer
+    options["replan_samples"] = 120
+    status, created = client.post("/api/episodes", {**GOOD, "method": "visual_mpc", "options": options})
+    assert status == 201, created  # 3 x 40 x 10 and 1 x 120 x 10: the budget, 1200, each
+    assert client.wait(created["id"])["status"] == "failed"  # the stand-in model cannot predict
 
 
 def test_a_designated_pixel_off_every_object_is_a_400(client, first_frames):
@@ -270,6 +394,101 @@ def test_unknown_ids_and_paths_are_404(client):
     assert client.get("/api/config")[0] == 200  # still up after all of it
 
 
+# -- cross-site protection ------------------------------------------------------------------------
+def test_a_post_from_a_foreign_origin_is_a_403_and_same_origin_or_none_is_served(client):
+    host = client.base.removeprefix("http://")
+    json_type = {"Content-Type": "application/json"}
+    for origin in ("http://evil.example", "null", f"https://{host}", "http://localhost:1"):
+        status, answer = client.post("/api/episodes", {**GOOD, "method": "initial"}, headers={**json_type, "Origin": origin})
+        assert status == 403 and answer["error"].startswith("origin:"), (origin, answer)
+        status, answer = client.post("/api/episodes/nope/stop", headers={**json_type, "Origin": origin})
+        assert status == 403, (origin, answer)
+    status, created = client.post("/api/episodes", {**GOOD, "method": "initial"}, headers={**json_type, "Origin": client.base})
+    assert status == 201, created
+    client.wait(created["id"])
+    status, created = client.post("/api/episodes", {**GOOD, "method": "initial"}, headers=json_type)  # no Origin: curl
+    assert status == 201, created
+    client.wait(created["id"])
+
+
+@pytest.mark.parametrize("kind", [None, "text/plain", "application/x-www-form-urlencoded", "multipart/form-data; boundary=x"])
+def test_a_post_that_is_not_declared_json_is_a_415(client, kind):
+    headers = {} if kind is None else {"Content-Type": kind}
+    status, answer = client.post("/api/episodes", {**GOOD, "method": "initial"}, headers=headers)
+    assert status == 415 and answer["error"].startswith("content-type:"), answer
+    status, answer = client.post("/api/episodes/nope/stop", headers=headers)
+    assert status == 415, answer
+
+
+def test_a_json_content_type_with_parameters_is_accepted(client):
+    status, created = client.post("/api/episodes", {**GOOD, "method": "initial"},
+                                  headers={"Content-Type": "Application/JSON; charset=utf-8"})
+    assert status == 201, created
+    client.wait(created["id"])
+
+
+def test_a_foreign_host_header_is_a_403_against_dns_rebinding(client):
+    port = client.base.rpartition(":")[2]
+    for host in (f"evil.example:{port}", "evil.example", f"127.0.0.1.evil.example:{port}", f"localhost.:{port}x"):
+        for method, path in (("GET", "/"), ("GET", "/api/config"), ("GET", "/api/scenes/push00/image.png"), ("POST", "/api/episodes")):
+            headers = {"Host": host, "Content-Type": "application/json"}
+            status, answer = client.call(method, path, {**GOOD, "method": "initial"}, headers=headers)
+            assert status == 403 and answer["error"].startswith("host:"), (host, path, answer)
+    for host in (f"localhost:{port}", f"LOCALHOST:{port}", f"127.0.0.1:{port}", f"[::1]:{port}", "localhost"):
+        status, _ = client.call("GET", "/api/config", headers={"Host": host})
+        assert status == 200, host
+
+
+def test_the_host_check_of_each_kind_of_bind():
+    from vfmpc.serve.guard import CrossSiteGuard, host_name
+
+    assert host_name("[::1]:8765") == "::1" and host_name("LocalHost.:80") == "localhost" and host_name("::1") == "::1"
+    local = CrossSiteGuard(None, "127.0.0.1")
+    assert local.host_allowed("127.0.0.1:8765") and local.host_allowed("localhost")
+    assert not local.host_allowed("192.168.1.5:8765") and not local.host_allowed("evil.example")
+    lan = CrossSiteGuard(None, "192.168.1.5", allowed_hosts=["robot.lab"])
+    assert lan.host_allowed("192.168.1.5:8765") and lan.host_allowed("robot.lab:8765") and lan.host_allowed("localhost")
+    assert not lan.host_allowed("10.0.0.1") and not lan.host_allowed("evil.example")
+    anywhere = CrossSiteGuard(None, "0.0.0.0")
+    # Bound to every interface: any address (a rebinding attack carries a name), not any name.
+    assert anywhere.host_allowed("10.0.0.1:8765") and anywhere.host_allowed("[fe80::1]:8765")
+    assert not anywhere.host_allowed("evil.example:8765")
+
+
+def test_the_page_has_an_icon_and_no_request_of_the_browser_is_a_404(client):
+    status, page = client.get("/")
+    assert status == 200 and b'rel="icon" href="/static/favicon.svg"' in page
+    for path in ("/static/favicon.svg", "/favicon.ico"):
+        with urllib.request.urlopen(client.base + path) as response:
+            assert response.status == 200 and response.headers["Content-Type"].startswith("image/svg+xml")
+            assert response.read().startswith(b"<svg")
+
+
+# -- NaN safety -------------------------------------------------------------------------------------
+def test_a_tracker_that_reports_nan_does_not_break_the_episode_views(client, monkeypatch):
+    import vfmpc.eval.episode as episode_module
+
+    class LostTracker(episode_module.FlowTracker):
+        """The measurement tracker, losing its pixel after the first frame."""
+
+        def update(self, frame):
+            super().update(frame)
+            return np.array([[np.nan, np.inf]])
+
+    monkeypatch.setattr(episode_module, "FlowTracker", LostTracker)
+    status, created = client.post("/api/episodes", {**GOOD, "method": "initial", "steps": 2})
+    assert status == 201, created
+    state = client.wait(created["id"])
+    assert state["status"] == "done", state["error"]
+    assert state["tracked"][1:] == [[[None, None]], [[None, None]]]
+    assert all(isinstance(d, float) for d in state["distance_per_step"])  # the truth stays finite
+    status, download = client.get(f"/api/episodes/{created['id']}/episode.json")
+    assert status == 200 and download["record"]["final_flow"] is None
+    assert download["record"]["tracking_error_per_step"] == [None, None]
+    assert decode_png(client.get(f"/api/episodes/{created['id']}/frames/2.png")[1]).shape == (512, 512, 3)
+    assert client.get(f"/api/episodes/{created['id']}/episode.gif")[0] == 200
+
+
 # -- the queue -------------------------------------------------------------------------------------
 def test_the_queue_is_bounded_and_a_stopped_episode_frees_its_slot():
     with serving(queue_size=2, start_worker=False) as (c, _):
@@ -299,6 +518,53 @@ def test_stopping_a_running_episode_ends_it_and_the_next_one_runs(client):
     assert client.get(f"/api/episodes/{long_one['id']}/episode.gif")[0] == 200
     _, next_one = client.post("/api/episodes", GOOD)
     assert client.wait(next_one["id"])["status"] == "done"
+
+
+def test_a_stop_during_a_visual_mpc_plan_acts_before_the_next_cem_iteration():
+    model = StillModel(sleep_s=0.3)
+    with serving(load=lambda: model) as (c, app):
+        body = {**GOOD, "method": "visual_mpc", "steps": 2, "options": {"first_iterations": 10}}
+        status, created = c.post("/api/episodes", body)
+        assert status == 201, created
+        deadline = time.monotonic() + 60
+        while model.calls < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        called = model.calls
+        assert c.post(f"/api/episodes/{created['id']}/stop")[0] == 200
+        state = c.wait(created["id"], timeout=30)
+        assert state["status"] == "stopped" and state["step"] == 0
+        # The model call under way when the stop came was the last: not the step's 10.
+        assert model.calls == called < 10
+        assert app.state.runner.get(created["id"]).controller.timings == []  # its first plan never finished
+
+
+def test_a_stop_during_an_oracle_mpc_plan_acts_within_the_plan(client):
+    # 10 x 40 x 3 = 1200 simulated actions: seconds of planning before the first step.
+    body = {**GOOD, "method": "oracle_mpc", "steps": 2,
+            "options": {"first_iterations": 10, "first_samples": 40, "horizon": 3}}
+    status, created = client.post("/api/episodes", body)
+    assert status == 201, created
+    client.wait(created["id"], until=("running",))
+    assert client.post(f"/api/episodes/{created['id']}/stop")[0] == 200
+    state = client.wait(created["id"], timeout=30)
+    assert state["status"] == "stopped" and state["step"] == 0
+    # Without a stop inside the plan, its first plan would have finished before the step.
+    episode = client.app.state.runner.get(created["id"])
+    assert episode.controller is not None and episode.controller.timings == []
+
+
+def test_an_unreadable_checkpoint_is_a_one_line_503(tmp_path):
+    from vfmpc.model import load_predictor
+
+    path = tmp_path / "garbage.pt"
+    path.write_bytes(b"this is not a checkpoint\n" * 10)
+    with serving(load=lambda: load_predictor(str(path)), checkpoint=str(path)) as (c, _):
+        status, answer = c.post("/api/episodes", {**GOOD, "method": "visual_mpc"})
+        assert status == 503, answer
+        message = answer["error"]
+        assert "\n" not in message and len(message) < 200, message
+        assert re.fullmatch(rf"checkpoint: cannot load '{re.escape(str(path))}': not a readable checkpoint \(\w+\)", message), message
+        assert c.post("/api/episodes", GOOD)[0] == 201  # the server goes on
 
 
 def test_a_failing_episode_is_reported_frees_its_slot_and_the_worker_goes_on():

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["start_server", "chromium", "run_on_page", "save_screenshot"]
+__all__ = ["start_server", "chromium", "run_on_page", "save_screenshot", "console_errors"]
 
 FINISHED = ("done", "failed", "stopped")
 
@@ -61,10 +61,30 @@ def chromium(width: int = 1500, height: int = 1120) -> Any:
         )
     options = webdriver.ChromeOptions()
     options.binary_location = binary
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})  # console errors, for console_errors()
     for flag in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
                  f"--window-size={width},{height}", "--hide-scrollbars", "--force-device-scale-factor=1"):
         options.add_argument(flag)
     return webdriver.Chrome(service=Service(executable_path=driver), options=options)
+
+
+def console_errors(driver: Any) -> list[str]:
+    """The page's console errors since the last call (a failed request is one)."""
+    return [entry["message"] for entry in driver.get_log("browser") if entry["level"] == "SEVERE"]
+
+
+# Notes what the page sends: the body of every POST and the most episode-state polls in
+# flight at once (the page should keep it to one).
+_WATCH_FETCH = r"""
+window.vfmpcSent = []; window.vfmpcPolls = {now: 0, most: 0};
+const plainFetch = window.fetch;
+window.fetch = async (url, options) => {
+  const poll = /^\/api\/episodes\/[0-9a-f]+$/.test(url) && (!options || options.method === "GET");
+  if (options && options.method === "POST") window.vfmpcSent.push({url, body: options.body ?? null});
+  if (poll) { window.vfmpcPolls.now++; window.vfmpcPolls.most = Math.max(window.vfmpcPolls.most, window.vfmpcPolls.now); }
+  try { return await plainFetch(url, options); } finally { if (poll) window.vfmpcPolls.now--; }
+};
+"""
 
 
 def _click_pixel(driver: Any, pixel: Sequence[float], image_size: int) -> None:
@@ -88,13 +108,14 @@ def run_on_page(
     pixels: Sequence[Sequence[float]],
     goals: Sequence[Sequence[float]],
     method: str,
-    steps: int,
+    steps: int | None,
     image_size: int = 64,
     timeout: float = 300.0,
 ) -> dict[str, Any]:
     """Load the page, choose ``scene``, click ``pixels`` then ``goals``, choose ``method`` and
-    ``steps``, press Run and wait for the end; returns what the page shows: the status, the
-    distances of its step table, the hint and error lines."""
+    ``steps`` (None: an empty box), press Run and wait for the end; returns what the page
+    shows: the status, the distances of its step table, the hint and error lines; and what
+    it sent: the POST bodies (``sent``) and the most polls it had in flight at once."""
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support import expected_conditions as ec
     from selenium.webdriver.support.select import Select
@@ -111,8 +132,10 @@ def run_on_page(
     Select(driver.find_element(By.ID, "method")).select_by_value(method)
     box = driver.find_element(By.ID, "steps")
     box.clear()
-    box.send_keys(str(steps))
+    if steps is not None:
+        box.send_keys(str(steps))
     hint = driver.find_element(By.ID, "hint").text
+    driver.execute_script(_WATCH_FETCH)
     driver.find_element(By.ID, "run").click()
     WebDriverWait(driver, timeout).until(
         lambda d: d.find_element(By.ID, "status").get_attribute("data-status") in FINISHED
@@ -128,6 +151,8 @@ def run_on_page(
         "shown_distance": driver.find_element(By.ID, "distance").text,
         "hint": hint,
         "error": driver.find_element(By.ID, "error").text,
+        "sent": driver.execute_script("return window.vfmpcSent"),
+        "most_polls": driver.execute_script("return window.vfmpcPolls.most"),
     }
 
 

@@ -2,6 +2,8 @@
 
 It listens on 127.0.0.1 (this machine only) unless ``--host`` says otherwise, and prints the
 page's address once it listens; ``--port 0`` takes a free port (the printed address has it).
+It answers only requests that name it in ``Host`` (``--allow-host`` adds names; see
+``vfmpc.serve.guard``).
 """
 from __future__ import annotations
 
@@ -21,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default="default", help="model checkpoint path, or 'default'")
     parser.add_argument("--tasks", default="default", help=f"the scenes offered: a task file or a suite ({', '.join(BUILTIN_SUITES)})")
     parser.add_argument("--queue", type=int, default=4, help="episodes that may wait for the model (beyond: HTTP 429)")
+    parser.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                        help="another name this server answers to in the Host header (repeatable; "
+                             "default: the --host, localhost and loopback addresses)")
     parser.add_argument("--open", action="store_true", help="open the page in the default web browser")
 
 
@@ -60,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
 
         return load_predictor(args.checkpoint)
 
-    app = create_app(suite, load, checkpoint=str(args.checkpoint), queue_size=args.queue)
+    app = create_app(suite, load, checkpoint=str(args.checkpoint), queue_size=args.queue, host=args.host,
+                     allowed_hosts=args.allow_host)
     host = f"[{args.host}]" if ":" in args.host else args.host
     url = f"http://{host}:{sock.getsockname()[1]}/"
     print(f"vfmpc serve: {url}  (scenes: suite '{suite.name}', checkpoint '{args.checkpoint}'; Ctrl-C stops)", flush=True)

@@ -5,8 +5,9 @@ One ``EpisodeRunner`` serves one model: a worker thread runs its episodes one at
 at most ``queue_size`` waiting (``QueueFull`` beyond). The episode itself is the evaluation's
 ``run_episode``; the server watches it through what that loop already records as it goes (the
 trace's frames and pixels, the controller's plans and timings) and through the environment it
-is handed, which notes each action and its time and ends the episode at the next step once a
-stop is asked for. Reads of a running episode come from other threads: they copy lists the
+is handed, which notes each action and its time. A stop ends the episode at the next
+environment step, model call (between CEM iterations of ``visual_mpc``) or simulated action
+(``oracle_mpc``'s rollouts), whichever comes first. Reads of a running episode come from other threads: they copy lists the
 worker only appends to, so they never wait for the planner.
 """
 from __future__ import annotations
@@ -21,10 +22,12 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from vfmpc.control import CEMSchedule
 from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
 from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
 from vfmpc.eval.tasks import Task, TaskSuite
-from vfmpc.serve.scenes import BadInput, check_pixels
+from vfmpc.serve.errors import BadInput, json_type, shown
+from vfmpc.serve.scenes import MAX_STEPS, check_pixels
 
 __all__ = [
     "EpisodeRequest",
@@ -35,11 +38,27 @@ __all__ = [
     "QueueFull",
     "STATUSES",
     "MAX_STEPS",
+    "SCHEDULE_LIMITS",
+    "PLAN_BUDGET",
 ]
 
 STATUSES = ("queued", "running", "done", "failed", "stopped")
 FINISHED = ("done", "failed", "stopped")
-MAX_STEPS = 100
+# Ceilings on the CEM schedule a request may ask for: a planning step costs about
+# iterations x samples x horizon model (or simulator) steps, and one episode holds the only
+# worker, so an unbounded request could keep every other visitor waiting for hours. Per option
+# they allow about 3x the paper's horizon (H=3), 2.5x its iterations (J=4), 5x its samples (M=40).
+SCHEDULE_LIMITS = {
+    "horizon": 10,
+    "first_iterations": 10,
+    "replan_iterations": 10,
+    "first_samples": 200,
+    "replan_samples": 200,
+}
+# ... and on their product, iterations x samples x horizon of one planning step: 2.5x the paper's
+# first plan (4 x 40 x 3 = 480). At the per-option ceilings alone a step of oracle_mpc would
+# simulate 20000 actions (~40 s on one core).
+PLAN_BUDGET = 1200
 _FIELDS = ("scene", "pixels", "goals", "method", "steps", "options", "seed")
 _OPTION_KEY = set("abcdefghijklmnopqrstuvwxyz_")
 
@@ -67,7 +86,7 @@ class EpisodeRequest:
 def _option_text(key: Any, value: Any) -> str:
     """One option in the method language of ``vfmpc eval`` (``key=value``)."""
     if not isinstance(key, str) or not key or not set(key) <= _OPTION_KEY:
-        raise BadInput(f"options: {key!r} is not an option name")
+        raise BadInput(f"options: {shown(key)} is not an option name")
     if isinstance(value, bool):
         return f"{key}={'true' if value else 'false'}"
     if isinstance(value, (int, float)):
@@ -76,21 +95,40 @@ def _option_text(key: Any, value: Any) -> str:
         return f"{key}={':'.join(repr(v) for v in value)}"
     if isinstance(value, str) and value and not set(value) & set(";=[],"):
         return f"{key}={value}"
-    raise BadInput(f"options.{key}: expected a number, true/false, a word or a list of numbers, got {value!r}")
+    raise BadInput(f"options.{key}: expected a number, true/false, a word or a list of numbers, got {shown(value)}")
 
 
 def _method_spec(method: Any, options: Any) -> MethodSpec:
     if not isinstance(method, str) or method not in METHODS:
-        raise BadInput(f"method: unknown method {method!r}; choose from {', '.join(METHODS)}")
+        raise BadInput(f"method: unknown method {shown(method)}; choose from {', '.join(METHODS)}")
+    if options is None:
+        options = {}
     if not isinstance(options, Mapping):
-        raise BadInput(f"options: expected an object of option: value, got {options!r}")
+        raise BadInput(f"options: expected an object of option: value (or null), got {shown(options)}")
     items = [_option_text(k, v) for k, v in options.items()]
     text = f"{method}[{';'.join(items)}]" if items else method
     try:
         (spec,) = parse_methods([text])
     except ValueError as exc:
         raise BadInput("options: " + str(exc).removeprefix("methods: ")) from None
+    if spec.kind in ("visual_mpc", "oracle_mpc"):
+        _check_schedule(spec.schedule)
     return spec
+
+
+def _check_schedule(schedule: CEMSchedule) -> None:
+    for name, ceiling in SCHEDULE_LIMITS.items():
+        value = getattr(schedule, name)
+        if value > ceiling:
+            raise BadInput(f"options.{name}: at most {ceiling} on this server, got {value}")
+    for phase in ("first", "replan"):
+        iterations, samples = getattr(schedule, f"{phase}_iterations"), getattr(schedule, f"{phase}_samples")
+        work = iterations * samples * schedule.horizon
+        if work > PLAN_BUDGET:
+            raise BadInput(
+                f"options: {phase}_iterations x {phase}_samples x horizon = {iterations} x {samples} x "
+                f"{schedule.horizon} = {work}, more than this server's {PLAN_BUDGET} per planning step"
+            )
 
 
 def _int_field(body: Mapping[str, Any], field: str, low: int, high: int) -> int | None:
@@ -98,7 +136,7 @@ def _int_field(body: Mapping[str, Any], field: str, low: int, high: int) -> int 
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise BadInput(f"{field}: expected an integer in [{low}, {high}], got {value!r}")
+        raise BadInput(f"{field}: expected an integer in [{low}, {high}], got {shown(value)}")
     return value
 
 
@@ -106,7 +144,7 @@ def parse_request(body: Any, image_size: int) -> EpisodeRequest:
     """The checks of a ``POST /api/episodes`` body that need no scene: fields, types, the
     pixels' count and bounds, the method and its options."""
     if not isinstance(body, Mapping):
-        raise BadInput(f"body: expected a JSON object, got {type(body).__name__}")
+        raise BadInput(f"body: expected a JSON object, got {json_type(body)}")
     unknown = sorted(set(body) - set(_FIELDS))
     if unknown:
         raise BadInput(f"{unknown[0]}: unknown field (allowed: {', '.join(_FIELDS)})")
@@ -114,7 +152,7 @@ def parse_request(body: Any, image_size: int) -> EpisodeRequest:
         raise BadInput("scene: missing required field")
     scene = body["scene"]
     if not isinstance(scene, (str, Mapping)):
-        raise BadInput(f"scene: expected a scene name or a task dict, got {scene!r}")
+        raise BadInput(f"scene: expected a scene name or a task dict, got {shown(scene)}")
     if "method" not in body:
         raise BadInput(f"method: missing required field (choose from {', '.join(METHODS)})")
     pixels = goals = None
@@ -125,7 +163,7 @@ def parse_request(body: Any, image_size: int) -> EpisodeRequest:
         if body.get("goals") is None:
             raise BadInput(f"goals: missing; expected {len(pixels)} (one per designated pixel)")
         goals = check_pixels(body["goals"], "goals", image_size, count=len(pixels))
-    spec = _method_spec(body["method"], body.get("options") or {})
+    spec = _method_spec(body["method"], body.get("options"))
     steps = _int_field(body, "steps", 1, MAX_STEPS)
     seed = _int_field(body, "seed", 0, 2**31 - 1) or 0
     return EpisodeRequest(scene, pixels, goals, spec, steps, seed)
@@ -142,7 +180,9 @@ def check_controller(spec: MethodSpec, task: Task, predictor: Any) -> None:
 
 class _WatchedEnv:
     """The environment as the episode loop sees it: it notes every action and the wall time
-    from frame to frame, and ends the episode at the next step once a stop is asked for."""
+    from frame to frame, and ends the episode at the next step once a stop is asked for.
+    ``oracle_mpc`` rolls its samples out on this environment (``advance``), so there a stop
+    also acts between two simulated actions of the plan being searched."""
 
     def __init__(self, env: Any, episode: "Episode"):
         self._env = env
@@ -167,9 +207,38 @@ class _WatchedEnv:
         self._last = now
         return out
 
+    def advance(self, action: Any) -> Any:
+        if self._episode.stop_requested.is_set():
+            raise EpisodeStopped
+        return self._env.advance(action)
+
+
+class _StoppablePredictor:
+    """The video model as one episode's controller sees it: a stop asked for during a
+    planning step ends the episode at the next model call, that is between two CEM
+    iterations, instead of after the whole step's J iterations."""
+
+    def __init__(self, predictor: Any, stop: threading.Event):
+        self._predictor = predictor
+        self._stop = stop
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._predictor, name)
+
+    def predict_flows(self, *args: Any, **kwargs: Any) -> Any:
+        if self._stop.is_set():
+            raise EpisodeStopped
+        return self._predictor.predict_flows(*args, **kwargs)
+
 
 def _rows(arrays: list[np.ndarray]) -> list[list[list[float]]]:
     return [np.round(np.asarray(a, np.float64), 3).tolist() for a in arrays]
+
+
+def _drawable(points: np.ndarray) -> np.ndarray:
+    """The points that can be drawn: a tracker that lost its pixel may report NaN."""
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    return points[np.isfinite(points).all(axis=1)]
 
 
 class Episode:
@@ -238,11 +307,14 @@ class Episode:
         }
 
     def snapshot_trace(self) -> EpisodeTrace:
-        """The trace so far (a copy that the worker no longer changes)."""
+        """The trace so far as the GIF draws it (a copy that the worker no longer changes;
+        non-finite pixels left out)."""
         n = self.frames_seen()
         t = self.trace
         plans = [p for p in self.plans() if p.step < n]
-        return EpisodeTrace(list(t.frames[:n]), list(t.truth[:n]), list(t.tracked[:n]), plans, t.goals)
+        truth = [_drawable(p) for p in t.truth[:n]]
+        tracked = [_drawable(p) for p in t.tracked[:n]]
+        return EpisodeTrace(list(t.frames[:n]), truth, tracked, plans, t.goals)
 
     def to_json(self) -> dict[str, Any]:
         """The download: the task, the live state and, once done, the evaluation's record."""
@@ -381,7 +453,9 @@ class EpisodeRunner:
 
     def _run(self, episode: Episode) -> None:
         try:
-            predictor = self.predictor() if episode.spec.kind == "visual_mpc" else None
+            predictor = None
+            if episode.spec.kind == "visual_mpc":
+                predictor = _StoppablePredictor(self.predictor(), episode.stop_requested)
             episode.controller = make_controller(episode.spec, episode.task, predictor, episode.seed)
             if self._env is None:
                 from vfmpc.sim import PushEnv
@@ -418,7 +492,8 @@ def frame_image(episode: Episode, t: int, scale: int) -> np.ndarray:
 
     trace = episode.trace
     size = episode.image_size
-    return draw_markers(upscale(trace.frames[t], size * scale), size, trace.truth[t], trace.goals, trace.tracked[t])
+    return draw_markers(upscale(trace.frames[t], size * scale), size, _drawable(trace.truth[t]), trace.goals,
+                        _drawable(trace.tracked[t]))
 
 
 def predicted_image(episode: Episode, t: int, panel: int) -> np.ndarray | None:

@@ -22,17 +22,15 @@ import numpy as np
 
 from vfmpc.control.tracking import DesignatedPoint
 from vfmpc.eval.tasks import Goal, Task, TaskSuite, parse_tasks
+from vfmpc.serve.errors import BadInput, shown
 
-__all__ = ["BadInput", "SceneCatalog", "random_scene_name", "check_pixels", "DEFAULT_STEPS", "MAX_POINTS"]
+__all__ = ["BadInput", "SceneCatalog", "random_scene_name", "check_pixels", "DEFAULT_STEPS", "MAX_POINTS", "MAX_STEPS"]
 
 DEFAULT_STEPS = 15  # episode length of a random scene (the built-in suites' too)
 MAX_POINTS = 2  # designated pixels per episode: one push, or a rotation by two ends
+MAX_STEPS = 100  # steps per episode, whichever way they are given (a request, a task dict, a suite task)
 _RANDOM = re.compile(r"random-([a-z]+)-(\d{1,9})")
 _CACHED_RANDOM = 32  # random scenes kept rendered
-
-
-class BadInput(ValueError):
-    """A request the server refuses (HTTP 400); the message is ``"<field>: <why>"``."""
 
 
 def random_scene_name(family: str, seed: int) -> str:
@@ -43,7 +41,7 @@ def check_pixels(value: Any, field: str, image_size: int, count: int | None = No
     """``[[r, c], ...]`` inside the image as float64 ``[P, 2]`` (1 to ``MAX_POINTS`` of them,
     or exactly ``count``)."""
     if not isinstance(value, list) or not value:
-        raise BadInput(f"{field}: expected a list of [row, col] pixels, got {value!r}")
+        raise BadInput(f"{field}: expected a list of [row, col] pixels, got {shown(value)}")
     if count is not None and len(value) != count:
         raise BadInput(f"{field}: expected {count} (one per designated pixel), got {len(value)}")
     if len(value) > MAX_POINTS:
@@ -54,9 +52,9 @@ def check_pixels(value: Any, field: str, image_size: int, count: int | None = No
             isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in pixel
         )
         if not ok:
-            raise BadInput(f"{field}[{i}]: expected [row, col] (two finite numbers), got {pixel!r}")
+            raise BadInput(f"{field}[{i}]: expected [row, col] (two finite numbers), got {shown(pixel)}")
         if not all(0 <= v <= image_size - 1 for v in pixel):
-            raise BadInput(f"{field}[{i}]: {pixel} lies outside the {image_size}x{image_size} image")
+            raise BadInput(f"{field}[{i}]: {shown(pixel)} lies outside the {image_size}x{image_size} image")
         out[i] = pixel
     return out
 
@@ -105,14 +103,14 @@ class SceneCatalog:
         match = _RANDOM.fullmatch(name)
         if match is None:
             raise BadInput(
-                f"{field}: no scene named {name!r} (a task of suite '{self.suite.name}' or "
+                f"{field}: no scene named {shown(name)} (a task of suite '{self.suite.name}' or "
                 f"random-<family>-<seed>)"
             )
         family, seed = match.group(1), int(match.group(2))
         from vfmpc.sim import FAMILIES, NUM_ROBOTS, sample_scene
 
         if family not in FAMILIES:
-            raise BadInput(f"{field}: unknown object family {family!r} (choose from {', '.join(FAMILIES)})")
+            raise BadInput(f"{field}: unknown object family {shown(family)} (choose from {', '.join(FAMILIES)})")
         rng = np.random.default_rng(seed)
         count = int(rng.integers(1, 4))
         robot = int(rng.integers(NUM_ROBOTS))
@@ -157,13 +155,19 @@ class SceneCatalog:
     def episode_task(self, scene: Any, pixels: np.ndarray | None, goals: np.ndarray | None, steps: int | None) -> Task:
         """The task an episode runs: scene ``scene`` (a name or a task dict) with the clicked
         ``pixels`` and ``goals`` (float [P, 2], both or neither; neither keeps the task's
-        own), ``steps`` long (None: the task's)."""
+        own), ``steps`` long (None: the task's, which must not exceed ``MAX_STEPS`` either)."""
         if isinstance(scene, str):
             task, name = self.scene_task(scene), scene
         elif isinstance(scene, Mapping):
             task, name = self._task_from_dict(scene, with_points=pixels is None), None
         else:
-            raise BadInput(f"scene: expected a scene name or a task dict, got {type(scene).__name__}")
+            raise BadInput(f"scene: expected a scene name or a task dict, got {shown(scene)}")
+        if steps is None and task.steps > MAX_STEPS:
+            where = "scene.steps" if name is None else "steps"
+            raise BadInput(
+                f"{where}: at most {MAX_STEPS} steps on this server, but scene {shown(task.name)} runs "
+                f"{task.steps}; give a smaller steps"
+            )
         if pixels is None:
             if not task.designated:
                 raise BadInput("pixels: missing; a random scene needs clicked pixels and goals")
@@ -194,7 +198,7 @@ class SceneCatalog:
         row, col = (int(round(v)) for v in pixel)
         index = int(rendered.segmentation[row, col])
         if index < 0:
-            raise BadInput(f"{field}: {_plain(pixel)} is not on an object (a designated pixel must lie on one)")
+            raise BadInput(f"{field}: {shown(_plain(pixel))} is not on an object (a designated pixel must lie on one)")
         env = self._env
         top = np.asarray(env.body_point(index, (0.0, 0.0)))
         hit = np.asarray(env.pixel_to_table(np.asarray([pixel], np.float64), size=self.image_size, height=top[2]))[0]

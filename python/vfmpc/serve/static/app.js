@@ -19,10 +19,9 @@ const page = {
 
 async function api(method, path, body) {
   const options = { method, headers: {} };
-  if (body !== undefined) {
-    options.headers["Content-Type"] = "application/json";
-    options.body = JSON.stringify(body);
-  }
+  // The server takes a POST only as JSON (its guard against cross-site requests).
+  if (method === "POST") options.headers["Content-Type"] = "application/json";
+  if (body !== undefined) options.body = JSON.stringify(body);
   const response = await fetch(path, options);
   const data = await response.json().catch(() => ({ error: `server: HTTP ${response.status}` }));
   if (!response.ok) throw new Error(data.error || `HTTP ${response.status}`);
@@ -158,9 +157,11 @@ async function run() {
     body = {
       scene: sceneName(),
       method: $("method").value,
-      steps: parseInt($("steps").value, 10),
       options: parseOptions($("options").value),
     };
+    // An empty steps box leaves steps out: the scene's own length.
+    const steps = $("steps").value.trim();
+    if (steps !== "") body.steps = Number(steps);
     if (!page.taskPoints) {
       body.pixels = page.pixels;
       body.goals = page.goals;
@@ -191,8 +192,7 @@ function startWatching(id) {
   $("download-gif").hidden = true;
   $("run").disabled = true;
   $("stop").disabled = false;
-  clearInterval(page.timer);
-  page.timer = setInterval(poll, POLL_MS);
+  clearTimeout(page.timer);
   poll();
 }
 
@@ -205,21 +205,25 @@ async function stop() {
   }
 }
 
+// One request at a time: the next poll is scheduled when this one's answer is in, so a slow
+// answer never piles requests up behind it.
 async function poll() {
   const id = page.episode;
   let state;
   try {
     state = await api("GET", `/api/episodes/${id}`);
   } catch (err) {
-    showError(err.message);
-    clearInterval(page.timer);
-    $("run").disabled = false;
+    if (id === page.episode) {
+      showError(err.message);
+      $("run").disabled = false;
+    }
     return;
   }
   if (id !== page.episode) return;
   render(state);
-  if (["done", "failed", "stopped"].includes(state.status)) {
-    clearInterval(page.timer);
+  if (!["done", "failed", "stopped"].includes(state.status)) {
+    page.timer = setTimeout(poll, POLL_MS);
+  } else {
     $("run").disabled = false;
     $("stop").disabled = true;
     for (const [link, file] of [["download-json", "episode.json"], ["download-gif", "episode.gif"]]) {
@@ -251,9 +255,14 @@ function render(state) {
     $("predicted-caption").textContent = `${state.method} makes no video predictions (only visual_mpc does)`;
   }
   const d = state.distance_per_step;
-  $("distance").textContent = d.length ? `${d[d.length - 1].toFixed(2)} px` : "–";
+  $("distance").textContent = d.length ? `${fixed(d[d.length - 1], 2)} px` : "–";
   plot(d, state.steps);
   table(state);
+}
+
+// The API writes a number it could not compute (NaN) as null.
+function fixed(value, digits) {
+  return value === null || value === undefined ? "–" : Number(value).toFixed(digits);
 }
 
 function table(state) {
@@ -261,12 +270,12 @@ function table(state) {
   const d = state.distance_per_step;
   for (let t = body.rows.length; t < d.length; t++) {
     const timing = t > 0 ? state.timings[t - 1] || {} : {};
-    const action = t > 0 && state.actions[t - 1] ? state.actions[t - 1].map((a) => a.toFixed(2)).join(", ") : "";
-    const cell = (v) => (v === undefined ? "" : Number(v).toFixed(3));
+    const action = t > 0 && state.actions[t - 1] ? state.actions[t - 1].map((a) => fixed(a, 2)).join(", ") : "";
+    const cell = (v) => (v === undefined ? "" : fixed(v, 3));
     const row = body.insertRow();
     row.dataset.t = String(t);
     row.dataset.distance = String(d[t]);
-    row.innerHTML = `<td>${t}</td><td class="distance">${d[t].toFixed(2)}</td><td>${cell(timing.total_s)}</td>` +
+    row.innerHTML = `<td>${t}</td><td class="distance">${fixed(d[t], 2)}</td><td>${cell(timing.total_s)}</td>` +
       `<td>${cell(timing.model_s)}</td><td>${cell(timing.flow_s)}</td><td>${cell(timing.step_wall_s)}</td><td>${action}</td>`;
   }
 }
@@ -277,7 +286,7 @@ function plot(distances, steps) {
   const w = canvas.width, h = canvas.height, left = 40, right = 12, top = 12, bottom = 28;
   ctx.clearRect(0, 0, w, h);
   const xmax = Math.max(steps, distances.length - 1, 1);
-  const ymax = Math.max(1, ...distances) * 1.1;
+  const ymax = Math.max(1, ...distances.filter(Number.isFinite)) * 1.1;
   const x = (t) => left + (t / xmax) * (w - left - right);
   const y = (v) => top + (1 - v / ymax) * (h - top - bottom);
   ctx.strokeStyle = "#555";
@@ -294,10 +303,17 @@ function plot(distances, steps) {
   ctx.strokeStyle = COLOURS.green;
   ctx.lineWidth = 2;
   ctx.beginPath();
-  distances.forEach((v, t) => (t ? ctx.lineTo(x(t), y(v)) : ctx.moveTo(x(t), y(v))));
+  let drawing = false; // a null distance (not computable) breaks the line
+  distances.forEach((v, t) => {
+    if (!Number.isFinite(v)) { drawing = false; return; }
+    if (drawing) ctx.lineTo(x(t), y(v)); else ctx.moveTo(x(t), y(v));
+    drawing = true;
+  });
   ctx.stroke();
   ctx.fillStyle = COLOURS.green;
-  distances.forEach((v, t) => { ctx.beginPath(); ctx.arc(x(t), y(v), 3, 0, 2 * Math.PI); ctx.fill(); });
+  distances.forEach((v, t) => {
+    if (Number.isFinite(v)) { ctx.beginPath(); ctx.arc(x(t), y(v), 3, 0, 2 * Math.PI); ctx.fill(); }
+  });
 }
 
 // -- start ------------------------------------------------------------------------------------
