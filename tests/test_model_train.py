@@ -17,7 +17,20 @@ from vfmpc.data import PushDataset
 from vfmpc.model import CDNA, CDNAConfig, CheckpointError, load_model, load_predictor
 from vfmpc.model.checkpoint import atomic_torch_save, read_checkpoint
 from vfmpc.model.metrics import score_rollout
-from vfmpc.model.train import TrainSettings, global_batch_indices, moved_pixels, train, weighted_image_loss
+from vfmpc.model.train import (
+    TrainSettings,
+    checkpoint_due,
+    global_batch_indices,
+    moved_pixels,
+    save_checkpoint,
+    setup_run,
+    to_batch,
+    train,
+    train_step,
+    validate,
+    validation_due,
+    weighted_image_loss,
+)
 
 from model_synthetic import write_shards
 
@@ -106,6 +119,32 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(tmp_path, train_set, v
     log_b = (broken / "log.csv").read_text().splitlines()
     strip = lambda rows: [",".join(r.split(",")[:7]) for r in rows]  # drop elapsed time
     assert strip(log_a) == strip(log_b)
+
+
+def test_the_pieces_of_train_compose_into_it(tmp_path, train_set, val_set):
+    """setup_run, train_step and save_checkpoint called by hand on the batches train() draws
+    give train()'s weights; a run set up with resume continues from the saved step."""
+    s = settings(steps=3)
+    whole, pieces = tmp_path / "whole", tmp_path / "pieces"
+    train(whole, CONFIG, s, train_set, val_set, progress=False)
+    run = setup_run(pieces, CONFIG, s)
+    assert run.step == run.start_step == 0 and run.net is run.model
+    run.model.train()
+    for step in range(s.steps):
+        assert not checkpoint_due(run, stop=False) or step == 0
+        batch = torch.utils.data.default_collate([train_set[i] for i in global_batch_indices(step, len(train_set), s.batch, s.seed)])
+        losses = train_step(run, *to_batch(batch, run.device))
+        assert losses.loss == pytest.approx(losses.image_loss + s.state_loss_weight * losses.state_loss)
+    assert run.step == s.steps and validation_due(run) and checkpoint_due(run, stop=False)
+    save_checkpoint(run, elapsed=0.0)
+    a, b = weights(whole / "model.pt"), weights(pieces / "model.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    resumed = setup_run(pieces, CONFIG, s, resume=True)
+    assert resumed.step == resumed.start_step == s.steps
+    assert all(torch.equal(v, b[k]) for k, v in resumed.model.state_dict().items())
+    assert set(validate(resumed.model, val_set, s, resumed.device)) == {"val_mse", "val_psnr_h3", "val_copy_psnr_h3", "val_ssim_h3"}
+    with pytest.raises(ValueError, match="seq_len"):
+        train_step(resumed, *(t[:, :-1] if t.ndim > 2 else t for t in to_batch(batch, resumed.device)))
 
 
 def test_resume_extends_a_finished_run(tmp_path, train_set, val_set):

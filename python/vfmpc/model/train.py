@@ -19,7 +19,6 @@ import argparse
 import csv
 import dataclasses
 import hashlib
-import json
 import math
 import os
 import random
@@ -34,7 +33,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
-from vfmpc.files import atomic_write
+from vfmpc.files import atomic_write, write_json_atomic
 from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters, ground_truth_count
 from vfmpc.model.checkpoint import (
     FORMAT,
@@ -235,9 +234,9 @@ def exit_ddp_worker() -> NoReturn:
     """End a finished torchrun worker without interpreter finalisation. A gloo worker thread
     may still be releasing the last collective's work, whose tensors have Python objects, while
     the interpreter finalises; taking the GIL then ends that thread inside a C++ destructor and
-    std::terminate aborts the process (SIGABRT after a finished run: 3 of 103 runs here, the
-    stack traced with gdb; pytorch/pytorch#179291). Every file this run writes is closed or
-    renamed into place before this is called."""
+    std::terminate aborts the process (SIGABRT after a finished run; pytorch/pytorch#179291;
+    docs/HISTORY.md). Every file this run writes is closed or renamed into place before this
+    is called."""
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(0)
@@ -337,6 +336,170 @@ def _check_model_config(payload: dict[str, Any], config: CDNAConfig, source: str
         )
 
 
+@dataclass
+class TrainingRun:
+    """A run in progress: where it writes, the model (and its DDP wrapper), the optimiser and
+    the step reached. ``setup_run`` makes one; ``train_step`` advances it one optimiser step;
+    ``save_checkpoint`` writes it out."""
+
+    out: Path
+    config: CDNAConfig
+    settings: TrainSettings
+    ranks: Dist
+    device: torch.device
+    model: CDNA
+    net: torch.nn.Module  # the model, or its DistributedDataParallel wrapper
+    optimiser: torch.optim.Optimizer
+    step: int = 0
+    start_step: int = 0  # where this process started (a resumed run: the checkpoint's step)
+    elapsed_before: float = 0.0  # training seconds of the runs before a resume
+
+
+@dataclass(frozen=True)
+class StepLosses:
+    loss: float  # what was minimised: fit loss + state_loss_weight * state loss
+    image_loss: float  # plain image MSE (the fit loss unless motion_weight > 0)
+    state_loss: float
+
+
+def setup_run(
+    out_dir: str | os.PathLike[str],
+    config: CDNAConfig,
+    settings: TrainSettings,
+    resume: bool = False,
+    device: str | torch.device | None = None,
+    ranks: Dist | None = None,
+) -> TrainingRun:
+    """A new run (random weights, or ``settings.init_from``'s), or with ``resume`` the run
+    saved in ``out_dir``'s checkpoint, whose settings must agree with ``settings``."""
+    ranks = ranks or Dist()
+    if settings.world_size != ranks.world:
+        raise ValueError(f"settings.world_size {settings.world_size} differs from the process group ({ranks.world})")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if device is None and ranks.active and torch.cuda.is_available():
+        device = f"cuda:{ranks.local_rank}"
+    dev = choose_device(device)
+    torch.manual_seed(settings.seed)
+    model = CDNA(config).to(dev)
+    optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    run = TrainingRun(out, config, settings, ranks, dev, model, model, optimiser)
+    if settings.init_from is not None and not resume:
+        init_path = resolve_checkpoint(settings.init_from)
+        init = read_checkpoint(init_path)
+        _check_model_config(init, config, f"init_from: {init_path}")
+        load_model_state(model, init["model"], init_path)  # copies into the tensors on `dev`
+    if resume:
+        _restore_checkpoint(run, out / CHECKPOINT_NAME)
+    if ranks.active:
+        run.net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    return run
+
+
+def _restore_checkpoint(run: TrainingRun, ckpt_path: Path) -> None:
+    if not ckpt_path.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+    payload = read_checkpoint(ckpt_path)
+    if "optimizer" not in payload or "step" not in payload or "train" not in payload:
+        raise CheckpointError(f"{ckpt_path}: a weights-only checkpoint cannot be resumed from")
+    _check_model_config(payload, run.config, str(ckpt_path))
+    now = _settings_dict(run.settings)
+    saved = {**RESUME_DEFAULTS, **payload["train"]}
+    diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in RESUME_KEYS if saved.get(k) != now[k]]
+    if diff:
+        raise CheckpointError(f"{ckpt_path}: training settings differ from the checkpoint ({'; '.join(diff)})")
+    load_model_state(run.model, payload["model"], ckpt_path)
+    try:
+        run.optimiser.load_state_dict(payload["optimizer"])
+    except (ValueError, KeyError) as e:
+        raise CheckpointError(f"{ckpt_path}: optimiser state does not fit the model ({e})") from e
+    run.step = run.start_step = int(payload["step"])
+    run.elapsed_before = float(payload.get("elapsed_s", 0.0))
+    rng_restore(payload["rng"])
+
+
+def train_step(run: TrainingRun, images: torch.Tensor, states: torch.Tensor, actions: torch.Tensor) -> StepLosses:
+    """One optimiser step on this rank's batch (tensors on ``run.device``); the scheduled
+    sampling draws come from a generator seeded by (seed, step, rank), so a resumed run
+    repeats them exactly."""
+    settings = run.settings
+    if images.shape[1] != settings.seq_len:
+        raise ValueError(f"dataset sequences have {images.shape[1]} frames, settings.seq_len is {settings.seq_len}")
+    gen = torch.Generator().manual_seed(derived_seed(settings.seed, 2, run.step, run.ranks.rank))
+    chooser = GroundTruthChooser(images.shape[0], run.step, settings.ss_k, gen, run.device)
+    outputs = run.net(images, states, actions, chooser)
+    pred_images = torch.stack([o.image for o in outputs], dim=1)
+    pred_states = torch.stack([o.state for o in outputs], dim=1)
+    image_loss = torch.mean((pred_images - images[:, CONTEXT_FRAMES:]) ** 2)
+    state_loss = torch.mean((pred_states - states[:, CONTEXT_FRAMES:]) ** 2)
+    fit_loss = image_loss
+    if settings.motion_weight > 0:
+        fit_loss = weighted_image_loss(pred_images, images, settings.motion_weight, run.ranks.world)
+    loss = fit_loss + settings.state_loss_weight * state_loss
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"non-finite loss at step {run.step}")
+    run.optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    run.optimiser.step()
+    run.step += 1
+    return StepLosses(float(loss.detach()), float(image_loss.detach()), float(state_loss.detach()))
+
+
+def save_checkpoint(run: TrainingRun, elapsed: float) -> None:
+    """The full training state (``checkpoint.pt``, what ``--resume`` reads) and the weights
+    (``model.pt``, what ``load_predictor`` reads); written by the main rank only."""
+    if not run.ranks.main:
+        return
+    atomic_torch_save(
+        {
+            "format": FORMAT,
+            "version": VERSION,
+            "config": run.config.to_json(),
+            "model": {k: v.detach().cpu() for k, v in run.model.state_dict().items()},
+            "optimizer": run.optimiser.state_dict(),
+            "step": run.step,
+            "elapsed_s": elapsed,
+            "train": _settings_dict(run.settings),
+            "rng": rng_snapshot(),
+        },
+        run.out / CHECKPOINT_NAME,
+    )
+    save_weights(run.out / WEIGHTS_NAME, run.config, run.model.state_dict())
+
+
+def log_row(run: TrainingRun, losses: StepLosses, batch: int, elapsed: float, per_epoch: int) -> dict[str, Any]:
+    """The ``log.csv`` row of the step just taken (validation columns are added by the caller)."""
+    return {
+        "step": run.step, "epoch": (run.step - 1) // per_epoch, "loss": f"{losses.loss:.6g}",
+        "image_loss": f"{losses.image_loss:.6g}", "state_loss": f"{losses.state_loss:.6g}",
+        "train_psnr": f"{10 * math.log10(1 / max(losses.image_loss, 1e-10)):.4f}",
+        "ground_truth_fraction": f"{ground_truth_count(batch, run.step - 1, run.settings.ss_k) / batch:.4f}",
+        "lr": run.settings.lr, "elapsed_s": f"{elapsed:.1f}",
+    }
+
+
+def validation_due(run: TrainingRun) -> bool:
+    return run.step % run.settings.val_every == 0 or run.step == run.settings.steps
+
+
+def checkpoint_due(run: TrainingRun, stop: bool) -> bool:
+    return run.step % run.settings.checkpoint_every == 0 or run.step == run.settings.steps or stop
+
+
+def write_summary(run: TrainingRun, finished: bool, last_loss: float, val: dict[str, float], elapsed: float) -> None:
+    """``summary.json`` (main rank): the final step and loss, and every rank's parameter
+    digest (equal digests: the DDP replicas stayed in sync)."""
+    digest = parameter_digest(run.model)
+    digests = [digest]
+    if run.ranks.active:
+        digests = [None] * run.ranks.world  # type: ignore[list-item]
+        dist.all_gather_object(digests, digest)
+    if run.ranks.main:
+        write_json_atomic(run.out / SUMMARY_NAME, {
+            "step": run.step, "finished": finished, "last_loss": last_loss, "val": val,
+            "world_size": run.ranks.world, "rank_parameter_sha256": digests, "elapsed_s": elapsed})
+
+
 def train(
     out_dir: str | os.PathLike[str],
     config: CDNAConfig,
@@ -350,129 +513,41 @@ def train(
 ) -> TrainResult:
     """Train (or continue training) into `out_dir`; returns after `settings.steps` steps or
     when `max_minutes` of wall time have passed (a checkpoint is written either way)."""
-    ranks = ranks or Dist()
-    if settings.world_size != ranks.world:
-        raise ValueError(f"settings.world_size {settings.world_size} differs from the process group ({ranks.world})")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    if device is None and ranks.active and torch.cuda.is_available():
-        device = f"cuda:{ranks.local_rank}"
-    dev = choose_device(device)
-    ckpt_path = out / CHECKPOINT_NAME
-
-    torch.manual_seed(settings.seed)
-    model = CDNA(config).to(dev)
-    optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
-    start_step, elapsed_before = 0, 0.0
-    if settings.init_from is not None and not resume:
-        init_path = resolve_checkpoint(settings.init_from)
-        init = read_checkpoint(init_path)
-        _check_model_config(init, config, f"init_from: {init_path}")
-        load_model_state(model, init["model"], init_path)  # copies into the tensors on `dev`
-    if resume:
-        if not ckpt_path.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        payload = read_checkpoint(ckpt_path)
-        if "optimizer" not in payload or "step" not in payload or "train" not in payload:
-            raise CheckpointError(f"{ckpt_path}: a weights-only checkpoint cannot be resumed from")
-        _check_model_config(payload, config, str(ckpt_path))
-        saved = payload["train"]
-        now = _settings_dict(settings)
-        saved = {**RESUME_DEFAULTS, **saved}
-        diff = [f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in RESUME_KEYS if saved.get(k) != now[k]]
-        if diff:
-            raise CheckpointError(f"{ckpt_path}: training settings differ from the checkpoint ({'; '.join(diff)})")
-        load_model_state(model, payload["model"], ckpt_path)
-        try:
-            optimiser.load_state_dict(payload["optimizer"])
-        except (ValueError, KeyError) as e:
-            raise CheckpointError(f"{ckpt_path}: optimiser state does not fit the model ({e})") from e
-        start_step = int(payload["step"])
-        elapsed_before = float(payload.get("elapsed_s", 0.0))
-        rng_restore(payload["rng"])
-
-    net: torch.nn.Module = model
-    if ranks.active:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-
-    def save(step: int, elapsed: float) -> None:
-        if not ranks.main:
-            return
-        atomic_torch_save(
-            {
-                "format": FORMAT,
-                "version": VERSION,
-                "config": config.to_json(),
-                "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                "optimizer": optimiser.state_dict(),
-                "step": step,
-                "elapsed_s": elapsed,
-                "train": _settings_dict(settings),
-                "rng": rng_snapshot(),
-            },
-            ckpt_path,
-        )
-        save_weights(out / WEIGHTS_NAME, config, model.state_dict())
-
-    log = CsvLog(out / LOG_NAME, start_step if resume else None) if ranks.main else None
+    run = setup_run(out_dir, config, settings, resume=resume, device=device, ranks=ranks)
+    ranks, dev, out = run.ranks, run.device, run.out
+    log = CsvLog(out / LOG_NAME, run.start_step if resume else None) if ranks.main else None
     board = open_tensorboard(out) if ranks.main else None
     if ranks.main:
-        (out / "config.json").write_text(json.dumps({"model": config.to_dict(), "train": _settings_dict(settings),
-                                                     "parameters": count_parameters(model)}, indent=2))
+        write_json_atomic(out / "config.json", {"model": config.to_dict(), "train": _settings_dict(settings),
+                                                "parameters": count_parameters(run.model)})
 
-    sampler = StepBatchSampler(start_step, settings.steps, len(train_set), settings.batch, ranks.rank, ranks.world, settings.seed)  # type: ignore[arg-type]
+    sampler = StepBatchSampler(run.start_step, settings.steps, len(train_set), settings.batch, ranks.rank, ranks.world, settings.seed)  # type: ignore[arg-type]
     loader = DataLoader(train_set, batch_sampler=sampler, num_workers=settings.workers,
                         persistent_workers=False, pin_memory=dev.type == "cuda")
     bar = None
     if progress and ranks.main:
         from tqdm import tqdm
 
-        bar = tqdm(total=settings.steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True)
+        bar = tqdm(total=settings.steps, initial=run.start_step, desc="train", unit="step", dynamic_ncols=True)
 
     t0 = time.monotonic()
-    step = start_step
     first_loss: float | None = None
     last_loss = float("nan")
     val: dict[str, float] = {}
     per_epoch = len(train_set) // (settings.batch * ranks.world)  # type: ignore[arg-type]
     finished = True
-    model.train()
+    run.model.train()
     try:
         for sample in loader:
             images, states, actions = to_batch(sample, dev)
-            if images.shape[1] != settings.seq_len:
-                raise ValueError(f"dataset sequences have {images.shape[1]} frames, settings.seq_len is {settings.seq_len}")
-            gen = torch.Generator().manual_seed(derived_seed(settings.seed, 2, step, ranks.rank))
-            chooser = GroundTruthChooser(images.shape[0], step, settings.ss_k, gen, dev)
-            outputs = net(images, states, actions, chooser)
-            pred_images = torch.stack([o.image for o in outputs], dim=1)
-            pred_states = torch.stack([o.state for o in outputs], dim=1)
-            image_loss = torch.mean((pred_images - images[:, CONTEXT_FRAMES:]) ** 2)
-            state_loss = torch.mean((pred_states - states[:, CONTEXT_FRAMES:]) ** 2)
-            fit_loss = image_loss
-            if settings.motion_weight > 0:
-                fit_loss = weighted_image_loss(pred_images, images, settings.motion_weight, ranks.world)
-            loss = fit_loss + settings.state_loss_weight * state_loss
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite loss at step {step}")
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            step += 1
-            last_loss = float(loss.detach())
+            losses = train_step(run, images, states, actions)
+            last_loss = losses.loss
             first_loss = last_loss if first_loss is None else first_loss
-            elapsed = elapsed_before + time.monotonic() - t0
-
-            row: dict[str, Any] = {
-                "step": step, "epoch": (step - 1) // per_epoch, "loss": f"{last_loss:.6g}",
-                "image_loss": f"{float(image_loss.detach()):.6g}", "state_loss": f"{float(state_loss.detach()):.6g}",
-                "train_psnr": f"{10 * math.log10(1 / max(float(image_loss.detach()), 1e-10)):.4f}",
-                "ground_truth_fraction": f"{ground_truth_count(images.shape[0], step - 1, settings.ss_k) / images.shape[0]:.4f}",
-                "lr": settings.lr, "elapsed_s": f"{elapsed:.1f}",
-            }
-            if step % settings.val_every == 0 or step == settings.steps:
+            elapsed = run.elapsed_before + time.monotonic() - t0
+            row = log_row(run, losses, images.shape[0], elapsed, per_epoch)
+            if validation_due(run):
                 if ranks.main:
-                    val = validate(model, val_set, settings, dev)
+                    val = validate(run.model, val_set, settings, dev)
                     row.update({k: f"{v:.6g}" for k, v in val.items()})
                 if ranks.active:
                     dist.barrier()
@@ -481,19 +556,19 @@ def train(
             if board is not None:
                 for key in ("loss", "image_loss", "state_loss", *val.keys()):
                     if row.get(key) not in (None, ""):
-                        board.add_scalar(key, float(row[key]), step)
+                        board.add_scalar(key, float(row[key]), run.step)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{last_loss:.5f}", **({"val_psnr": f"{val['val_psnr_h3']:.2f}"} if "val_psnr_h3" in val else {}))
 
-            stop = settings.max_minutes is not None and elapsed - elapsed_before > settings.max_minutes * 60
+            stop = settings.max_minutes is not None and elapsed - run.elapsed_before > settings.max_minutes * 60
             if ranks.active:  # every rank must stop at the same step
                 flag = torch.tensor([1.0 if stop else 0.0])
                 dist.all_reduce(flag)
                 stop = bool(flag.item() > 0)
-            if step % settings.checkpoint_every == 0 or step == settings.steps or stop:
-                save(step, elapsed)
-            if stop and step < settings.steps:
+            if checkpoint_due(run, stop):
+                save_checkpoint(run, elapsed)
+            if stop and run.step < settings.steps:
                 finished = False
                 break
     finally:
@@ -504,20 +579,12 @@ def train(
         if board is not None:
             board.close()
 
-    if step == start_step and ranks.main:  # nothing to do (already at settings.steps); keep files consistent
-        save(step, elapsed_before)
-    digest = parameter_digest(model)
-    digests = [digest]
-    if ranks.active:
-        digests = [None] * ranks.world  # type: ignore[list-item]
-        dist.all_gather_object(digests, digest)
-    if ranks.main:
-        summary = {"step": step, "finished": finished, "last_loss": last_loss, "val": val,
-                   "world_size": ranks.world, "rank_parameter_sha256": digests,
-                   "elapsed_s": elapsed_before + time.monotonic() - t0}
-        (out / SUMMARY_NAME).write_text(json.dumps(summary, indent=2))
-    return TrainResult(step=step, finished=finished, last_loss=last_loss, first_loss=first_loss, val=val,
-                       elapsed_s=elapsed_before + time.monotonic() - t0)
+    if run.step == run.start_step:  # nothing to do (already at settings.steps); keep files consistent
+        save_checkpoint(run, run.elapsed_before)
+    elapsed = run.elapsed_before + time.monotonic() - t0
+    write_summary(run, finished, last_loss, val, elapsed)
+    return TrainResult(step=run.step, finished=finished, last_loss=last_loss, first_loss=first_loss, val=val,
+                       elapsed_s=run.elapsed_before + time.monotonic() - t0)
 
 
 # ---------------------------------------------------------------- CLI
