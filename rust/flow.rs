@@ -1,4 +1,4 @@
-//! Propagation of designated-pixel distributions through the flow operator (DESIGN.md).
+//! Propagation of designated-pixel distributions through the flow operator (docs/ARCHITECTURE.md).
 //!
 //! CDNA form, per step (r = k / 2, zeros outside the image, cross-correlation as in
 //! `torch.nn.functional.conv2d(padding=r)`):

@@ -143,3 +143,38 @@ def test_mujoco_gl_is_set_in_one_place():
     setters = sorted(name for name, path in module_files().items()
                      if 'environ.setdefault("MUJOCO_GL"' in path.read_text())
     assert setters == ["vfmpc.sim"]
+
+
+def tree_paths(tree: str, root: str = "python/vfmpc/") -> set[str]:
+    """The paths below ``root`` that an indented tree (two spaces a level) names."""
+    paths, stack, inside = set(), [], False
+    for line in tree.splitlines():
+        if not line.strip():
+            continue
+        name, depth = line.split()[0], (len(line) - len(line.lstrip())) // 2
+        if depth == 0:
+            inside, stack = name == root, []
+            continue
+        if inside:
+            stack = stack[: depth - 1] + [name.rstrip("/")]
+            paths.add("/".join(stack))
+    return paths
+
+
+def test_the_architecture_tree_lists_every_module():
+    text = (PACKAGE.parents[1] / "docs" / "ARCHITECTURE.md").read_text()
+    listed = tree_paths(text.split("## Tree", 1)[1].split("```")[1])
+    assert {"sim/env.py", "data/episodes.py", "viz.py"} <= listed  # the reader reads the tree
+    missing = sorted(rel for path in module_files().values()
+                     if (rel := str(path.relative_to(PACKAGE))) not in listed
+                     and not (path.name == "__init__.py" and rel.count("/") == 1 and rel.split("/")[0] in listed))
+    assert not missing, f"docs/ARCHITECTURE.md's tree leaves out {missing}"
+
+
+def test_no_file_cites_a_document_outside_the_repository():
+    root = PACKAGE.parents[1]
+    outside = ("DESIGN" + ".md", "../" + "shared")  # the first draft lived outside the repository
+    texts = [p for d in ("python", "rust", "tests", "benches", "docs") for p in (root / d).rglob("*")
+             if p.suffix in (".py", ".pyi", ".rs", ".md", ".toml")] + [root / "README.md"]
+    cited = [f"{p.relative_to(root)}: {s}" for p in texts for s in outside if s in p.read_text()]
+    assert not cited, "\n".join(cited)

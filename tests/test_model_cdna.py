@@ -33,7 +33,7 @@ def context(rng: np.random.Generator, size: int, m: int, horizon: int) -> tuple[
 
 
 def naive_cdna(image: np.ndarray, kernels: np.ndarray, masks: np.ndarray) -> np.ndarray:
-    """DESIGN.md: P'(y,x) = m0·P(y,x) + Σ_c m_c(y,x)·Σ_ij K_c(i,j)·P(y+i−r, x+j−r), zeros outside."""
+    """docs/ARCHITECTURE.md: P'(y,x) = m0·P(y,x) + Σ_c m_c(y,x)·Σ_ij K_c(i,j)·P(y+i−r, x+j−r), zeros outside."""
     ch, h, w = image.shape
     c_count, k, _ = kernels.shape
     r = k // 2

@@ -102,8 +102,8 @@ class CEMSchedule:
     # Bound of every sampled action coordinate, a share of the env's full range [-1, 1]
     # (1.0: the full range, as the paper sampled its robot's). One full-range step moves a
     # pushed object 2-4 px at 64x64, most of a task; where the model under-predicts how far,
-    # full-range plans overshoot. Half-range steps let the loop correct: on the default suite
-    # final/initial 0.56 -> 0.27 (docs/EVALUATION.md).
+    # full-range plans overshoot. Half-range steps let the loop correct (the measurements:
+    # docs/HISTORY.md).
     action_limit: float = 0.5
 
     def __post_init__(self) -> None:

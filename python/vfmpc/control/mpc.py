@@ -59,7 +59,7 @@ class VisualMPCOptions:
         are taken to move with the designated pixel on its object, and the mean over a small
         patch is less exposed to one pixel's prediction error; 0 scores the designated pixels
         alone (the paper). The default 2 px was chosen on the ``tune`` suite
-        (docs/EVALUATION.md).
+        (docs/HISTORY.md).
     """
 
     cost: str = "logprob"

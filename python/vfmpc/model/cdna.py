@@ -3,7 +3,7 @@ the changes of Finn & Levine 2017: layer normalisation after every layer and C =
 
 One call of :meth:`CDNA.step` consumes the current image, state and action and returns the
 flow that maps the current image to the next one, the next image (that flow applied to the
-current image) and the next state. The flow is the DESIGN.md operator
+current image) and the next state. The flow is the operator of docs/ARCHITECTURE.md
 
     P'(y,x) = m0(y,x)·P(y,x) + Σ_c m_c(y,x) · Σ_{i,j} K_c(i,j) · P(y+i−r, x+j−r)
 
@@ -130,7 +130,7 @@ def normalise_kernels(logits: Tensor, kind: str, dim: tuple[int, ...]) -> Tensor
 
 
 def apply_cdna(image: Tensor, kernels: Tensor, masks: Tensor) -> Tensor:
-    """The DESIGN.md CDNA operator on a batch of images.
+    """The CDNA flow operator (docs/ARCHITECTURE.md) on a batch of images.
 
     image [B, ch, h, w], kernels [B, C, k, k], masks [B, C+1, h, w] → [B, ch, h, w]:
     ``m0·I + Σ_c m_c·(K_c ⋆ I)`` with each kernel applied to every colour channel
@@ -146,7 +146,7 @@ def apply_cdna(image: Tensor, kernels: Tensor, masks: Tensor) -> Tensor:
 
 
 def apply_dna(image: Tensor, flows: Tensor) -> Tensor:
-    """The DESIGN.md dense operator: image [B, ch, h, w], flows [B, h, w, k, k] →
+    """The dense flow operator (docs/ARCHITECTURE.md): image [B, ch, h, w], flows [B, h, w, k, k] →
     ``I'(y,x) = Σ_{i,j} F(y,x,i,j) · I(y+i−r, x+j−r)``."""
     b, ch, h, w = image.shape
     k = flows.shape[-1]
