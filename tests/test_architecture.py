@@ -24,7 +24,7 @@ LAYERS = {
     "vfmpc.serve": 6,
 }
 # Modules of the package root that are shared helpers, not entry points (layer 0).
-BASE_MODULES = {"vfmpc", "vfmpc._core", "vfmpc.viz", "vfmpc.files", "vfmpc.fields"}
+BASE_MODULES = {"vfmpc", "vfmpc._core", "vfmpc.viz", "vfmpc.files", "vfmpc.fields", "vfmpc.errors"}
 
 
 def module_files() -> dict[str, Path]:

@@ -153,8 +153,9 @@ def test_model_eval_tasks_scores_several_checkpoints_on_the_same_rollouts(tmp_pa
     for argv, message in ((["--checkpoint", "default,default"], "listed twice"),
                           (["--rollout-speed", "0"], "--rollout-speed"),
                           (["--gif", str(tmp_path / "p2"), "--gif-count", "0"], "--gif-count")):
-        with pytest.raises(ValueError, match=message):
-            main(["model-eval", "--tasks", str(tasks), "--json", str(out), *argv])
+        assert main(["model-eval", "--tasks", str(tasks), "--json", str(out), *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("vfmpc model-eval: error: ") and message in err and err.count("\n") == 1, err
     with pytest.raises(SystemExit):
         main(["model-eval", "--tasks", str(tasks), "--data", str(tmp_path), "--json", str(out)])
     assert "not allowed with" in capsys.readouterr().err

@@ -12,19 +12,21 @@ import numpy as np
 from vfmpc.eval.harness import evaluate_suite
 from vfmpc.eval.methods import METHODS, parse_methods
 from vfmpc.eval.report import format_report
-from vfmpc.eval.tasks import load_tasks
+from vfmpc.eval.tasks import TaskSuite, load_tasks
 
 __all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="results", help="folder for demo.json, gifs/ and summary.png")
-    parser.add_argument("--tasks", default="default", help="suite or task file (default: the default suite)")
-    parser.add_argument("--checkpoint", default="default", help="model checkpoint (default: the shipped one)")
-    parser.add_argument("--methods", default=",".join(METHODS))
-    parser.add_argument("--repeats", type=int, default=1)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tasks", default="default", help="suite or task file")
+    parser.add_argument("--checkpoint", default="default", help="model checkpoint ('default': the shipped one)")
+    parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated methods (see vfmpc eval --help)")
+    parser.add_argument("--repeats", type=int, default=1, help="episodes per task and method")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the controllers' sampling")
+    parser.add_argument("--limit", type=int, default=None, help="only the first N tasks (a quick look)")
     parser.add_argument("--no-gif", action="store_true", help="skip the GIFs (faster)")
+    parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
 
 
 class _LastFrames:
@@ -58,6 +60,10 @@ def run(args: argparse.Namespace) -> int:
         methods = parse_methods(args.methods)
         if args.repeats < 1:
             raise ValueError(f"repeats: expected >= 1, got {args.repeats}")
+        if args.limit is not None:
+            if args.limit < 1:
+                raise ValueError(f"limit: expected >= 1, got {args.limit}")
+            suite = TaskSuite(suite.name, suite.image_size, suite.tasks[: args.limit], suite.description)
     except ValueError as exc:
         print(f"vfmpc demo: error: {exc}", file=sys.stderr)
         return 2
@@ -78,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         gif_dir=None if args.no_gif else out / "gifs",
         json_path=out / "demo.json",
         on_episode=last_frames,
+        progress=not args.quiet,
     )
     print()
     print(format_report(summary))

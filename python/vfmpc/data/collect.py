@@ -23,6 +23,7 @@ import numpy as np
 
 from vfmpc.data import shards as shard_io
 from vfmpc.data.episodes import DEFAULT_SPEED, CollectConfig, make_env, run_episode
+from vfmpc.errors import InputError, user_input
 from vfmpc.files import write_json_atomic
 
 MANIFEST = "collection.json"
@@ -100,10 +101,10 @@ def _check_manifest(out: Path, cfg: CollectConfig) -> None:
         try:
             existing = json.loads(path.read_text())
         except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: unreadable collection manifest ({exc})") from exc
+            raise InputError(f"{path}: unreadable collection manifest ({exc})") from exc
         if existing != wanted:
             diff = sorted(k for k in set(existing) | set(wanted) if existing.get(k) != wanted.get(k))
-            raise ValueError(f"--out {out}: holds a collection made with different settings "
+            raise InputError(f"--out {out}: holds a collection made with different settings "
                              f"({', '.join(diff)}); use a new folder")
         return
     write_json_atomic(path, wanted)
@@ -132,7 +133,7 @@ def collect(cfg: CollectConfig, out: Path, workers: int = 1, progress: bool = Tr
 
     cfg.validate()
     if workers < 1:
-        raise ValueError(f"workers: must be >= 1, got {workers}")
+        raise ValueError(f"workers: expected an integer >= 1, got {workers}")
     out.mkdir(parents=True, exist_ok=True)
     _check_manifest(out, cfg)
     shard_io.remove_stale_temporaries(out)
@@ -209,33 +210,40 @@ def _share(text: str) -> float:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder for the shards")
-    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--episodes", type=int, default=200, help="episodes to collect")
     parser.add_argument("--steps", type=int, default=30, help="steps (actions) per episode")
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (one EGL context each)")
+    parser.add_argument("--seed", type=int, default=0, help="episode i is drawn from (seed, i) alone")
     parser.add_argument("--objects", choices=["train", "novel"], default="train",
                         help="object family")
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--num-objects", type=_num_objects, default=(1, 3),
-                        help="objects per episode: N or LO-HI (default 1-3)")
+    parser.add_argument("--image-size", type=int, default=64, help="camera frames are IMAGE_SIZE x IMAGE_SIZE")
+    parser.add_argument("--num-objects", type=_num_objects, default="1-3", help="objects per episode: N or LO-HI")
     parser.add_argument("--episodes-per-shard", type=int, default=25,
                         help="episodes per shard file (the train/val split is by shard)")
     parser.add_argument("--robots", type=int, default=10,
                         help="camera poses: robot ids drawn from range(ROBOTS)")
     parser.add_argument("--lift", action="store_true", help="3-D actions with a lift axis")
-    parser.add_argument("--speed", type=_speed, default=DEFAULT_SPEED,
-                        help="LO-HI: each step's move is scaled by a factor drawn from this "
-                             "range (default 0.6-1.0)")
+    parser.add_argument("--speed", type=_speed, default="-".join(f"{v:g}" for v in DEFAULT_SPEED),
+                        help="LO-HI: each step's move is scaled by a factor drawn from this range")
     parser.add_argument("--through-share", type=_share, default=0.0,
                         help="share of episodes that are one straight push through the object "
-                             "nearest the pusher, at one speed (default 0: all random pushes)")
+                             "nearest the pusher, at one speed (0: all random pushes)")
     parser.add_argument("--preview", action="store_true",
                         help="only write OUT/preview.png, a contact sheet of sample frames "
                              "(train and novel objects, several robot ids)")
-    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
+    cfg = CollectConfig(episodes=args.episodes, steps=args.steps, seed=args.seed,
+                        family=args.objects, image_size=args.image_size,
+                        num_objects=tuple(args.num_objects),
+                        episodes_per_shard=args.episodes_per_shard, num_robots=args.robots,
+                        lift=args.lift, speed=tuple(args.speed), through_share=args.through_share)
+    with user_input():
+        cfg.validate()
+        if args.workers < 1:
+            raise ValueError(f"workers: expected an integer >= 1, got {args.workers}")
     if args.preview:
         from vfmpc.data.preview import write_contact_sheet
 
@@ -243,20 +251,12 @@ def run(args: argparse.Namespace) -> int:
                                    image_size=args.image_size, num_objects=args.num_objects)
         print(f"wrote {path}")
         return 0
-    cfg = CollectConfig(episodes=args.episodes, steps=args.steps, seed=args.seed,
-                        family=args.objects, image_size=args.image_size,
-                        num_objects=tuple(args.num_objects),
-                        episodes_per_shard=args.episodes_per_shard, num_robots=args.robots,
-                        lift=args.lift, speed=tuple(args.speed), through_share=args.through_share)
     try:
-        totals = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress)
+        totals = collect(cfg, args.out, workers=args.workers, progress=not args.quiet)
     except BrokenProcessPool as exc:
         print(f"vfmpc collect: a worker died ({exc}); rerun the same command to resume",
               file=sys.stderr)
         return 1
-    except (ValueError, shard_io.ShardError) as exc:
-        print(f"vfmpc collect: {exc}", file=sys.stderr)
-        return 2
     share, steps = motion_share(args.out)
     print(f"collected {int(totals['episodes'])} episodes ({int(totals['frames'])} frames) in "
           f"{totals['seconds']:.1f} s: {totals['frames_per_s']:.0f} frames/s with "

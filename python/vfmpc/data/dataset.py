@@ -10,6 +10,20 @@ import torch
 from torch.utils.data import Dataset
 
 from vfmpc.data.shards import ShardError, list_shards, read_header
+from vfmpc.errors import InputError, InputNotFoundError
+
+
+def episode_frames(root: str | os.PathLike, flag: str = "root") -> int:
+    """The fewest frames per episode over the shards in ``root``, the longest window a
+    dataset of it can hold; ``InputNotFoundError``/``InputError`` naming ``flag`` if ``root``
+    is not a folder of shards, ``ShardError`` if a shard cannot be read."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputNotFoundError(f"{flag}: {root} is not a folder (expected the --out folder of 'vfmpc collect')")
+    paths = list_shards(root)
+    if not paths:
+        raise InputError(f"{flag}: no shard-*.h5 files in {root} (collect them with 'vfmpc collect --out {root}')")
+    return min(int(read_header(p)["shapes"]["images"][1]) for p in paths)
 
 
 def split_shards(paths: list[Path], split: str, val_fraction: float) -> list[Path]:

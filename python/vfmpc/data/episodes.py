@@ -38,17 +38,22 @@ class CollectConfig:
         from vfmpc.sim.objects import FAMILIES
         from vfmpc.sim.scene import MAX_OBJECTS_PER_SCENE
 
-        checks = [("episodes", self.episodes >= 1), ("steps", self.steps >= 1),
-                  ("seed", self.seed >= 0), ("image_size", 8 <= self.image_size <= 1024),
-                  ("episodes_per_shard", self.episodes_per_shard >= 1),
-                  ("num_robots", self.num_robots >= 1),
-                  ("num_objects", 1 <= self.num_objects[0] <= self.num_objects[1]
-                   <= MAX_OBJECTS_PER_SCENE),
-                  ("speed", len(self.speed) == 2 and 0.0 <= self.speed[0] <= self.speed[1] <= 1.0),
-                  ("through_share", 0.0 <= self.through_share <= 1.0)]
-        for name, ok in checks:
+        from vfmpc.sim.env import MAX_IMAGE_SIZE
+
+        checks = [("episodes", self.episodes >= 1, "an integer >= 1"),
+                  ("steps", self.steps >= 1, "an integer >= 1"),
+                  ("seed", self.seed >= 0, "an integer >= 0"),
+                  ("image_size", 8 <= self.image_size <= MAX_IMAGE_SIZE, f"an integer in [8, {MAX_IMAGE_SIZE}]"),
+                  ("episodes_per_shard", self.episodes_per_shard >= 1, "an integer >= 1"),
+                  ("num_robots", self.num_robots >= 1, "an integer >= 1"),
+                  ("num_objects", 1 <= self.num_objects[0] <= self.num_objects[1] <= MAX_OBJECTS_PER_SCENE,
+                   f"LO-HI with 1 <= LO <= HI <= {MAX_OBJECTS_PER_SCENE}"),
+                  ("speed", len(self.speed) == 2 and 0.0 <= self.speed[0] <= self.speed[1] <= 1.0,
+                   "LO-HI with 0 <= LO <= HI <= 1"),
+                  ("through_share", 0.0 <= self.through_share <= 1.0, "a share in [0, 1]")]
+        for name, ok, expected in checks:
             if not ok:
-                raise ValueError(f"{name}: invalid value {getattr(self, name)!r}")
+                raise ValueError(f"{name}: expected {expected}, got {getattr(self, name)!r}")
         if self.family not in FAMILIES:
             raise ValueError(f"objects: must be one of {FAMILIES}, got {self.family!r}")
 

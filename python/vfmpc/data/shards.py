@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from vfmpc.errors import InputError
 from vfmpc.files import TEMP_MARK, atomic_write
 
 FORMAT_VERSION = 1
@@ -44,7 +45,7 @@ SHARD_GLOB = "shard-*.h5"
 REQUIRED_DATASETS = ("images", "actions", "states", "robot", "seeds")
 
 
-class ShardError(ValueError):
+class ShardError(InputError):
     """A shard file is missing, corrupt, truncated or inconsistent."""
 
 

@@ -23,6 +23,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from vfmpc.errors import InputError
 from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
 from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
 from vfmpc.eval.tasks import BUILTIN_SUITES, TaskSuite, load_tasks
@@ -84,7 +85,7 @@ def evaluate(
     if repeats < 1:
         raise ValueError(f"repeats: expected >= 1, got {repeats}")
     if predictor is not None and int(predictor.image_size) != suite.image_size:
-        raise ValueError(
+        raise InputError(
             f"checkpoint: the model predicts {predictor.image_size}x{predictor.image_size} frames "
             f"but the tasks are at {suite.image_size}x{suite.image_size}"
         )
@@ -198,17 +199,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--checkpoint", default="default", help="model checkpoint path, or 'default'")
     parser.add_argument("--repeats", type=int, default=1, help="episodes per task and method")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the controllers' sampling (with --compare: of the bootstrap)")
     parser.add_argument("--json", default=None, help="write the results JSON here")
     parser.add_argument("--gif", default=None, help="write one GIF per episode into this folder")
-    parser.add_argument("--cost", choices=("logprob", "distance"), default="logprob")
-    parser.add_argument("--goal-sigma", type=float, default=0.0)
-    parser.add_argument("--tracker", choices=("flow", "oracle"), default="flow")
+    parser.add_argument("--cost", choices=("logprob", "distance"), default="logprob",
+                        help="visual_mpc's cost: log-probability of the pixel at its goal, or expected distance")
+    parser.add_argument("--goal-sigma", type=float, default=0.0,
+                        help="> 0: score a Gaussian neighbourhood of the goal (px) instead of its pixel (logprob)")
+    parser.add_argument("--tracker", choices=("flow", "oracle"), default="flow",
+                        help="how the controllers follow the designated pixels: optical flow, or the simulator")
     parser.add_argument("--track-size", type=int, default=256, help="camera resolution of the flow tracker")
     parser.add_argument("--steps", type=int, default=None, help="override every task's episode length")
     parser.add_argument("--limit", type=int, default=None, help="only the first N tasks")
     parser.add_argument("--no-resume", action="store_true", help="ignore episodes finished by an earlier run")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--report", nargs="+", default=None, metavar="JSON",
         help="run nothing: print one table from results JSONs of the same suite (and write it with --json)",
@@ -223,7 +227,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --compare: the method label to compare (one for both files, or A's,B's); "
              "default: every label the two files share",
     )
-    parser.add_argument("--resamples", type=int, default=None, help="with --compare: bootstrap resamples (default 10000)")
+    parser.add_argument("--resamples", type=int, default=None, help="with --compare: bootstrap resamples (unset: 10000)")
 
 
 def _read_json(path: str, flag: str) -> Any:
@@ -301,6 +305,8 @@ def run(args: argparse.Namespace) -> int:
         config = EvalConfig(cost=args.cost, goal_sigma=args.goal_sigma, tracker=args.tracker,
                             track_size=args.track_size, steps=args.steps)
         methods = parse_methods(args.methods, config)
+        if args.repeats < 1:
+            raise ValueError(f"repeats: expected >= 1, got {args.repeats}")
         if args.limit is not None:
             if args.limit < 1:
                 raise ValueError(f"limit: expected >= 1, got {args.limit}")

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
+from vfmpc.errors import InputError, user_input
 from vfmpc.files import write_json_atomic
 from vfmpc.eval.tasks import BUILTIN_SUITES
 from vfmpc.model.cdna import CDNA, CONTEXT_FRAMES
@@ -35,15 +36,18 @@ def parse_horizons(text: str) -> tuple[int, ...]:
     try:
         hs = tuple(sorted({int(x) for x in text.split(",") if x.strip()}))
     except ValueError:
-        raise ValueError(f"--horizons must be comma-separated positive integers, got {text!r}") from None
+        raise InputError(f"--horizons must be comma-separated positive integers, got {text!r}") from None
     if not hs or hs[0] < 1:
-        raise ValueError(f"--horizons must be comma-separated positive integers, got {text!r}")
+        raise InputError(f"--horizons must be comma-separated positive integers, got {text!r}")
     return hs
 
 
 def evaluate_model(model: CDNA, dataset: Any, horizons: tuple[int, ...], batch: int = 32,
-                   device: torch.device | None = None, max_sequences: int | None = None) -> dict[str, Any]:
+                   device: torch.device | None = None, max_sequences: int | None = None,
+                   progress: bool = False) -> dict[str, Any]:
     """Scores of `model` and copy-last on `dataset` (PushDataset layout, ≥ 2 + max(horizons) frames)."""
+    from tqdm import tqdm
+
     device = device or torch.device("cpu")
     n = len(dataset) if max_sequences is None else min(max_sequences, len(dataset))
     if n == 0:
@@ -51,7 +55,8 @@ def evaluate_model(model: CDNA, dataset: Any, horizons: tuple[int, ...], batch: 
     loader = DataLoader(Subset(dataset, range(n)), batch_size=batch, shuffle=False)
     parts: dict[str, list[torch.Tensor]] = {"model_psnr": [], "model_ssim": [], "copy_psnr": [], "copy_ssim": []}
     model.eval()
-    for sample in loader:
+    for sample in tqdm(loader, desc="model-eval", unit="batch", disable=not progress, file=sys.stderr,
+                       dynamic_ncols=True):
         images = torch.as_tensor(sample["images"], dtype=torch.float32, device=device)
         states = torch.as_tensor(sample["states"], dtype=torch.float32, device=device)
         actions = torch.as_tensor(sample["actions"], dtype=torch.float32, device=device)
@@ -134,16 +139,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gif", default=None, help="directory for prediction GIFs (with --tasks: motion.png, "
                         "the designated-pixel distributions of the largest pushes)")
     parser.add_argument("--gif-count", type=int, default=4, help="sequences to draw with --gif")
-    parser.add_argument("--horizons", default=",".join(map(str, DEFAULT_HORIZONS)), help="comma-separated (default 3,8); with --tasks the first (smallest) is the horizon")
+    parser.add_argument("--horizons", default=",".join(map(str, DEFAULT_HORIZONS)),
+                        help="comma-separated prediction horizons; with --tasks the first (smallest) is the horizon")
     parser.add_argument("--rollout-speed", type=float, default=1.0,
                         help="with --tasks: scale of the scripted pushes' actions (0.5: the planner's bound)")
     parser.add_argument("--rank-actions", type=int, default=0, metavar="N",
                         help="with --tasks: also roll out N x N tied action sequences in the planner's box from "
                              "every step and score how well each model chooses among them (regret, rank correlation)")
-    parser.add_argument("--split", choices=("all", "train", "val"), default="all")
-    parser.add_argument("--max-sequences", type=int, default=None)
-    parser.add_argument("--batch", type=int, default=32)
-    parser.add_argument("--device", default=None)
+    parser.add_argument("--split", choices=("all", "train", "val"), default="all",
+                        help="which shards of --data to score (train's split, 10%% of the shards held out)")
+    parser.add_argument("--max-sequences", type=int, default=None, help="score only the first N sequences")
+    parser.add_argument("--batch", type=int, default=32, help="sequences per forward pass")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (unset: CUDA when available)")
+    parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
 
 
 def _run_motion(args: argparse.Namespace, horizon: int) -> int:
@@ -154,23 +162,25 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
 
     checkpoints = [c.strip() for c in str(args.checkpoint).split(",") if c.strip()]
     if not checkpoints:
-        raise ValueError("--checkpoint: expected at least one checkpoint")
+        raise InputError("--checkpoint: expected at least one checkpoint")
     if len(set(checkpoints)) != len(checkpoints):
-        raise ValueError(f"--checkpoint: a checkpoint is listed twice ({args.checkpoint})")
+        raise InputError(f"--checkpoint: a checkpoint is listed twice ({args.checkpoint})")
     if not (np.isfinite(args.rollout_speed) and 0.0 < args.rollout_speed <= 1.0):
-        raise ValueError(f"--rollout-speed: expected a share in (0, 1], got {args.rollout_speed!r}")
+        raise InputError(f"--rollout-speed: expected a share in (0, 1], got {args.rollout_speed!r}")
     if args.gif and args.gif_count < 1:
-        raise ValueError(f"--gif-count: expected a positive number, got {args.gif_count}")
+        raise InputError(f"--gif-count: expected a positive number, got {args.gif_count}")
     if args.rank_actions != 0 and args.rank_actions < 2:
-        raise ValueError(f"--rank-actions: expected 0 (off) or at least 2 points per axis, got {args.rank_actions}")
+        raise InputError(f"--rank-actions: expected 0 (off) or at least 2 points per axis, got {args.rank_actions}")
     suite = load_tasks(args.tasks)
     predictors = {c: load_predictor(c, device=args.device) for c in checkpoints}
-    windows = record_rollouts(suite, horizon=horizon, speed=args.rollout_speed, action_grid=args.rank_actions)
-    results = {c: score_motion(p, windows) for c, p in predictors.items()}
+    progress = not args.quiet
+    windows = record_rollouts(suite, horizon=horizon, speed=args.rollout_speed, action_grid=args.rank_actions,
+                              progress=progress)
+    results = {c: score_motion(p, windows, progress=progress) for c, p in predictors.items()}
     print(format_motion_table(results))
     if args.rank_actions:
         for c, p in predictors.items():
-            results[c]["ranking"] = score_ranking(p, windows)
+            results[c]["ranking"] = score_ranking(p, windows, progress=progress)
         print()
         print(format_ranking_table({c: r["ranking"] for c, r in results.items()}))
     write_json_atomic(args.json, {"tasks": str(args.tasks), "rollout_speed": args.rollout_speed,
@@ -185,19 +195,33 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from vfmpc.data import PushDataset
+    from vfmpc.data.dataset import episode_frames
 
     configure_threads()
     horizons = parse_horizons(args.horizons)
     if args.batch < 1:
-        raise ValueError(f"--batch must be positive, got {args.batch}")
+        raise InputError(f"--batch must be positive, got {args.batch}")
+    if args.max_sequences is not None and args.max_sequences < 1:
+        raise InputError(f"--max-sequences must be positive, got {args.max_sequences}")
     if args.tasks is not None:
         return _run_motion(args, horizons[0])
+    seq_len = CONTEXT_FRAMES + max(horizons)
+    frames = episode_frames(args.data, "--data")
+    if seq_len > frames:
+        raise InputError(f"--horizons {args.horizons}: horizon {max(horizons)} needs {seq_len} frames per sequence "
+                         f"({CONTEXT_FRAMES} context + {max(horizons)}), the episodes in {args.data} have {frames}; "
+                         f"use horizons up to {frames - CONTEXT_FRAMES}")
     device = choose_device(args.device)
     model, _ = load_model(args.checkpoint, device=device)
-    seq_len = CONTEXT_FRAMES + max(horizons)
     # Non-overlapping windows: each scored frame appears once.
-    dataset = PushDataset(args.data, seq_len, split=args.split, stride=seq_len)
-    result = evaluate_model(model, dataset, horizons, batch=args.batch, device=device, max_sequences=args.max_sequences)
+    with user_input():  # the split may hold out more shards than there are
+        dataset = PushDataset(args.data, seq_len, split=args.split, stride=seq_len)
+    if dataset.image_size != model.config.image_size:
+        raise InputError(f"--checkpoint {args.checkpoint}: the model predicts {model.config.image_size}x"
+                         f"{model.config.image_size} frames, the episodes in {args.data} are "
+                         f"{dataset.image_size}x{dataset.image_size}")
+    result = evaluate_model(model, dataset, horizons, batch=args.batch, device=device,
+                            max_sequences=args.max_sequences, progress=not args.quiet)
     result["checkpoint"] = str(args.checkpoint)
     result["data"] = str(args.data)
     print(format_table(result))

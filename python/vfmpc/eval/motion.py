@@ -44,6 +44,7 @@ default is 3).
 """
 from __future__ import annotations
 
+import sys
 from typing import Any, Sequence
 
 import numpy as np
@@ -93,12 +94,15 @@ def action_grid_sequences(n: int, horizon: int, limit: float | None = None) -> n
 
 
 def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int | None = None,
-                    env: Any = None, speed: float = 1.0, action_grid: int = 0) -> list[MotionWindow]:
+                    env: Any = None, speed: float = 1.0, action_grid: int = 0,
+                    progress: bool = False) -> list[MotionWindow]:
     """Scripted pushes on every task (servo, simulator pixel track); the scored windows.
     ``speed`` scales the servo's actions (0.5: the planner's default half-range bound).
     ``action_grid`` > 0 also rolls out that many points per axis of tied action sequences
     from every window's state (see the module docstring). An env that is not given is made
     here and closed afterwards."""
+    from tqdm import tqdm
+
     from vfmpc.sim import PushEnv
 
     if not isinstance(horizon, (int, np.integer)) or horizon < 1:
@@ -112,7 +116,8 @@ def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int
     try:
         if grid is not None and env.action_space.shape != (2,):
             raise ValueError(f"action_grid: ranks planar actions; this env's actions are {env.action_space.shape}")
-        return [w for task in suite.tasks for w in _task_windows(env, task, size, horizon, steps, speed, grid)]
+        tasks = tqdm(suite.tasks, desc="rollouts", unit="task", disable=not progress, file=sys.stderr)
+        return [w for task in tasks for w in _task_windows(env, task, size, horizon, steps, speed, grid)]
     finally:
         if own_env:
             env.close()
@@ -220,13 +225,15 @@ def _first_step_rows(pred: Any, window: MotionWindow, min_motion: float) -> list
     return rows
 
 
-def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: float = MIN_MOTION_PX) -> dict[str, Any]:
+def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: float = MIN_MOTION_PX,
+                 progress: bool = False) -> dict[str, Any]:
     """Pixel-motion scores of ``predictor`` on ``windows`` (see the module docstring)."""
+    from tqdm import tqdm
     if not windows:
         raise ValueError("windows: nothing to score (no task had enough steps for the horizon)")
     rows = []
     first_rows: list[tuple[float, float, float]] = []
-    for window in windows:
+    for window in tqdm(windows, desc="motion", unit="window", disable=not progress, file=sys.stderr):
         maps, pred = _predicted_maps(predictor, window)
         predicted = _expected(maps)
         first_rows += _first_step_rows(pred, window, min_motion)
@@ -282,10 +289,12 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "logprob",
                   goal_sigma: float = 0.0, neighbourhood: float | None = None,
-                  min_spread: float = MIN_SPREAD_PX) -> dict[str, Any]:
+                  min_spread: float = MIN_SPREAD_PX, progress: bool = False) -> dict[str, Any]:
     """How well ``predictor`` chooses among each window's action grid when its sequences are
     scored as ``VisualMPC`` scores them (default: its default cost and neighbourhood); see
     the module docstring. Windows need ``record_rollouts(..., action_grid=n)``."""
+    from tqdm import tqdm
+
     from vfmpc import score_cdna
     from vfmpc.control.mpc import DEFAULT_NEIGHBOURHOOD, neighbourhood_points
 
@@ -296,7 +305,7 @@ def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "
         raise ValueError("windows: none has an action grid (record_rollouts(..., action_grid=n))")
     rows = []
     tied = nonfinite = 0
-    for w in graded:
+    for w in tqdm(graded, desc="ranking", unit="window", disable=not progress, file=sys.stderr):
         true = np.linalg.norm(w.choice_ends - w.goals[None], axis=2).mean(axis=1)  # [G]
         if true.max() - true.min() < min_spread:
             continue

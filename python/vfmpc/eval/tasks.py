@@ -23,7 +23,7 @@ A task file is JSON::
 - ``world``: a table point (x, y) metres (or (x, y, z)); with two numbers the point is taken
   at the designated point's initial height, so the goal is where that point should go.
 
-Errors raise ``ValueError`` naming the file and the field, e.g.
+Errors raise ``InputError`` (a ``ValueError``) naming the file and the field, e.g.
 ``suite.json: tasks[2].designated[0].object: index 3 out of range (the task has 2 objects)``.
 """
 from __future__ import annotations
@@ -37,6 +37,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from vfmpc.control.tracking import DesignatedPoint, ground_truth_pixels
+from vfmpc.errors import InputError
 from vfmpc.fields import check_fields
 
 __all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SUITES", "GOAL_TYPES"]
@@ -120,11 +121,13 @@ class TaskSuite:
 
 
 # -- validation helpers ------------------------------------------------------------------------
-def _int(value: Any, field: str, minimum: int | None = None) -> int:
+def _int(value: Any, field: str, minimum: int | None = None, maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"{field}: expected an integer, got {value!r}")
     if minimum is not None and value < minimum:
         raise ValueError(f"{field}: expected an integer >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{field}: expected an integer <= {maximum}, got {value}")
     return int(value)
 
 
@@ -209,7 +212,9 @@ def parse_tasks(data: Any, source: str = "tasks") -> TaskSuite:
         if not isinstance(data, Mapping):
             raise ValueError(f"expected a JSON object with a 'tasks' list, got {type(data).__name__}")
         check_fields(data, _SUITE_FIELDS, ("tasks",))
-        image_size = _int(data.get("image_size", 64), "image_size", 16)
+        from vfmpc.sim.env import MAX_IMAGE_SIZE
+
+        image_size = _int(data.get("image_size", 64), "image_size", 16, MAX_IMAGE_SIZE)
         description = data.get("description", "")
         if not isinstance(description, str):
             raise ValueError(f"description: expected a string, got {description!r}")
@@ -223,7 +228,7 @@ def parse_tasks(data: Any, source: str = "tasks") -> TaskSuite:
                 raise ValueError(f"tasks[{i}].name: duplicate name {t.name!r} (also tasks[{seen[t.name]}])")
             seen[t.name] = i
     except ValueError as exc:
-        raise ValueError(f"{source}: {exc}") from None
+        raise InputError(f"{source}: {exc}") from None
     return TaskSuite(Path(source).stem, image_size, tasks, description)
 
 
@@ -231,13 +236,19 @@ def load_tasks(spec: str | Path) -> TaskSuite:
     """A built-in suite by name (``default``, ``rotate``, ``tune``) or a task file path."""
     path = TASKS_DIR / f"{spec}.json" if str(spec) in BUILTIN_SUITES else Path(spec)
     if not path.is_file():
-        raise ValueError(
+        raise InputError(
             f"tasks: {str(spec)!r} is neither a built-in suite ({', '.join(BUILTIN_SUITES)}) nor a file"
         )
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason}); a task file is JSON") from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path.name}: not valid JSON: {exc}") from None
+        raise InputError(f"{path.name}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise InputError(f"{path}: nested too deeply to be a task file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the task file ({exc.strerror or exc})") from None
     suite = parse_tasks(data, path.name)
     return TaskSuite(str(spec) if str(spec) in BUILTIN_SUITES else path.stem, suite.image_size,
                      suite.tasks, suite.description)

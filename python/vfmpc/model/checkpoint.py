@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 
+from vfmpc.errors import InputError, InputNotFoundError
 from vfmpc.files import atomic_write
 from vfmpc.model.cdna import CDNA, CDNAConfig
 
@@ -21,7 +22,7 @@ VERSION = 1
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "default.pt"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     """A checkpoint file that cannot be read, is not a vfmpc checkpoint, or does not match."""
 
 
@@ -35,7 +36,7 @@ def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
         return DEFAULT_WEIGHTS
     p = Path(path)
     if not p.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {p}")
+        raise InputNotFoundError(f"checkpoint not found: {p}")
     return p
 
 
@@ -65,7 +66,11 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         payload = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated/garbage/unsafe files
-        raise CheckpointError(f"{p}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+        # torch's own message advises loading with weights_only=False, which would run
+        # whatever code the file holds: never pass it on.
+        reason = ("it holds Python objects besides tensors and plain values, which vfmpc does not unpickle"
+                  if "Unsupported global" in str(e) else "not a file torch.save wrote, or a truncated one")
+        raise CheckpointError(f"{p}: not a readable checkpoint ({reason})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{p}: not a vfmpc CDNA checkpoint (missing format tag {FORMAT!r})")
     if payload.get("version") != VERSION:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vfmpc.errors import InputError
 from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, Encoded, LSTMStates, expand_batch
 from vfmpc.model.checkpoint import load_model
 
@@ -27,9 +28,9 @@ def configure_threads() -> int:
         try:
             n = int(raw)
         except ValueError:
-            raise ValueError(f"VFMPC_THREADS must be a positive integer, got {raw!r}") from None
+            raise InputError(f"VFMPC_THREADS must be a positive integer, got {raw!r}") from None
         if n < 1:
-            raise ValueError(f"VFMPC_THREADS must be a positive integer, got {raw!r}")
+            raise InputError(f"VFMPC_THREADS must be a positive integer, got {raw!r}")
         if torch.get_num_threads() != n:
             torch.set_num_threads(n)
     return torch.get_num_threads()
@@ -38,7 +39,15 @@ def configure_threads() -> int:
 def choose_device(device: str | torch.device | None) -> torch.device:
     if device is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
+    try:
+        chosen = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise InputError(f"device: {device!r} is not a torch device (cpu, cuda, cuda:1, ...)") from exc
+    if chosen.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device: {device!r} asks for CUDA, which this machine's torch cannot use")
+    if chosen.type == "cuda" and chosen.index is not None and chosen.index >= torch.cuda.device_count():
+        raise InputError(f"device: {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return chosen
 
 
 @dataclass

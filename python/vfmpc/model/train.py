@@ -34,6 +34,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
+from vfmpc.errors import InputError, InputNotFoundError, user_input
 from vfmpc.files import atomic_write
 from vfmpc.model.cdna import (CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters,
                               ground_truth_count, split_masks)
@@ -378,7 +379,7 @@ def train(
         load_model_state(model, init["model"], init_path)  # copies into the tensors on `dev`
     if resume:
         if not ckpt_path.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+            raise InputNotFoundError(f"--resume: no checkpoint at {ckpt_path} (start the run without --resume)")
         payload = read_checkpoint(ckpt_path)
         if "optimizer" not in payload or "step" not in payload or "train" not in payload:
             raise CheckpointError(f"{ckpt_path}: a weights-only checkpoint cannot be resumed from")
@@ -534,68 +535,84 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="directory of collected HDF5 shards (vfmpc collect --out)")
     parser.add_argument("--out", required=True, help="run directory: checkpoint.pt, model.pt, log.csv")
     parser.add_argument("--steps", type=int, required=True, help="total optimiser steps (including resumed ones)")
-    parser.add_argument("--batch", type=int, default=16, help="sequences per step and process (default 16)")
-    parser.add_argument("--seq-len", type=int, default=10, help="frames per training sequence: 2 context + predicted (default 10)")
+    parser.add_argument("--batch", type=int, default=16, help="sequences per step and process")
+    parser.add_argument("--seq-len", type=int, default=10, help="frames per training sequence: 2 context + predicted")
     parser.add_argument("--width", type=float, default=1.0, help="multiplier of the conv-LSTM widths 32,32,64,64,128,64,32")
-    parser.add_argument("--transform", choices=("cdna", "dna"), default="cdna")
+    parser.add_argument("--transform", choices=("cdna", "dna"), default="cdna",
+                        help="how the model moves pixels: CDNA kernels shared over the image, or DNA per-pixel kernels")
     parser.add_argument("--num-masks", type=int, default=5,
-                        help="C, the CDNA's kernel-transformed copies (default 5); with --init from a "
+                        help="C, the CDNA's kernel-transformed copies; with --init from a "
                         "model with fewer, its channels are split so training starts from its prediction")
-    parser.add_argument("--kernel-norm", choices=("relu", "softmax"), default="relu")
+    parser.add_argument("--kernel-norm", choices=("relu", "softmax"), default="relu",
+                        help="how the transform kernels are normalised to sum to one")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--init", default=None, metavar="CHECKPOINT",
                         help="start a new run from these weights (a path or 'default'): fine-tuning with a "
                         "fresh optimiser from step 0; the model flags must match them")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initial weights, data order and sampling")
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     parser.add_argument("--ss-k", type=float, default=400.0,
                         help="scheduled-sampling k of k/(k+exp(step/k)); 'inf' always feeds the ground truth")
-    parser.add_argument("--state-loss-weight", type=float, default=0.1)
+    parser.add_argument("--state-loss-weight", type=float, default=0.1,
+                        help="weight of the pusher-state L2 loss beside the image loss")
     parser.add_argument("--motion-weight", type=float, default=0.0,
                         help="W: pixels that changed since the previous true frame weigh 1+W in the "
-                        "image loss (default 0: plain L2)")
-    parser.add_argument("--checkpoint-every", type=int, default=200)
-    parser.add_argument("--val-every", type=int, default=200)
+                        "image loss (0: plain L2)")
+    parser.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
+    parser.add_argument("--val-every", type=int, default=200, help="steps between validations")
     parser.add_argument("--val-sequences", type=int, default=128, help="validation sequences scored at each validation")
     parser.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out for validation")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     parser.add_argument("--no-in-memory", action="store_true", help="read frames from the shards per window "
                         "instead of loading all images up front")
     parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this much wall time")
-    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (default: CUDA when available)")
-    parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (unset: CUDA when available)")
+    parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from vfmpc.data import PushDataset
+    from vfmpc.data.dataset import episode_frames
 
     ranks = init_distributed()
     succeeded = False
     try:
         if ranks.active and "VFMPC_THREADS" not in os.environ and not torch.cuda.is_available():
             torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", ranks.world))))
-        configure_threads()
-        settings = TrainSettings(
-            steps=args.steps, batch=args.batch, seq_len=args.seq_len, lr=args.lr, seed=args.seed, ss_k=args.ss_k,
-            state_loss_weight=args.state_loss_weight, checkpoint_every=args.checkpoint_every,
-            val_every=args.val_every, val_sequences=args.val_sequences, workers=args.workers,
-            max_minutes=args.max_minutes, world_size=ranks.world, init_from=args.init,
-            motion_weight=args.motion_weight,
-        )
-        # Training windows start at every frame; validation takes non-overlapping windows.
-        train_set = PushDataset(args.data, args.seq_len, split="train", val_fraction=args.val_fraction,
-                                in_memory=not args.no_in_memory)
-        val_set = (PushDataset(args.data, args.seq_len, split="val", val_fraction=args.val_fraction, stride=args.seq_len)
-                   if args.val_fraction > 0 else None)
-        image_size, action_dim, state_dim = infer_model_dims(train_set)
-        config = CDNAConfig(image_size=image_size, action_dim=action_dim, state_dim=state_dim, width=args.width,
-                            transform=args.transform, kernel_norm=args.kernel_norm, num_masks=args.num_masks)
+        with user_input():
+            configure_threads()
+            settings = TrainSettings(
+                steps=args.steps, batch=args.batch, seq_len=args.seq_len, lr=args.lr, seed=args.seed, ss_k=args.ss_k,
+                state_loss_weight=args.state_loss_weight, checkpoint_every=args.checkpoint_every,
+                val_every=args.val_every, val_sequences=args.val_sequences, workers=args.workers,
+                max_minutes=args.max_minutes, world_size=ranks.world, init_from=args.init,
+                motion_weight=args.motion_weight,
+            )
+            choose_device(args.device)
+            if args.init is not None:
+                resolve_checkpoint(args.init)
+            if args.resume and not (Path(args.out) / CHECKPOINT_NAME).is_file():  # before loading the data
+                raise InputNotFoundError(f"--resume: no checkpoint at {Path(args.out) / CHECKPOINT_NAME} "
+                                         "(start the run without --resume)")
+            frames = episode_frames(args.data, "--data")
+            if args.seq_len > frames:
+                raise InputError(f"--seq-len: {args.seq_len} frames per sequence, but the episodes in {args.data} "
+                                 f"have {frames}")
+            # Training windows start at every frame; validation takes non-overlapping windows.
+            train_set = PushDataset(args.data, args.seq_len, split="train", val_fraction=args.val_fraction,
+                                    in_memory=not args.no_in_memory)
+            val_set = (PushDataset(args.data, args.seq_len, split="val", val_fraction=args.val_fraction,
+                                   stride=args.seq_len) if args.val_fraction > 0 else None)
+            image_size, action_dim, state_dim = infer_model_dims(train_set)
+            config = CDNAConfig(image_size=image_size, action_dim=action_dim, state_dim=state_dim, width=args.width,
+                                transform=args.transform, kernel_norm=args.kernel_norm,
+                                num_masks=args.num_masks)
         if ranks.main:
             print(f"vfmpc train: {len(train_set)} training sequences, {len(val_set) if val_set is not None else 0} "
                   f"validation, {count_parameters(CDNA(config))} parameters, {torch.get_num_threads()} threads, "
                   f"world size {ranks.world}", file=sys.stderr)
         result = train(args.out, config, settings, train_set, val_set, resume=args.resume, device=args.device,
-                       progress=not args.no_progress, ranks=ranks)
+                       progress=not args.quiet, ranks=ranks)
         if ranks.main:
             status = "done" if result.finished else "stopped at the time limit (resume with --resume)"
             val = ", ".join(f"{k}={v:.4g}" for k, v in result.val.items())

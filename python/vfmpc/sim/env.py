@@ -52,6 +52,7 @@ _SLOT_GEOMS = ("box_a", "box_b", "cylinder", "capsule")
 _GEOM_TYPES = {"box_a": "box", "box_b": "box", "cylinder": "cylinder", "capsule": "capsule"}
 OBJECT_CONTYPE = 3
 OBJECT_CONAFFINITY = 3
+MAX_IMAGE_SIZE = 1024       # px: the offscreen framebuffer of push_scene.xml
 HIDDEN_GROUP = 5            # not drawn by the default visual options (groups 0-2)
 
 
@@ -174,8 +175,8 @@ class PushEnv(gym.Env):
                  render_mode: str | None = None, render_size: int | None = None) -> None:
         super().__init__()
         if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) \
-                or not 8 <= image_size <= 1024:
-            raise ValueError(f"image_size: expected an integer in [8, 1024], got {image_size!r}")
+                or not 8 <= image_size <= MAX_IMAGE_SIZE:
+            raise ValueError(f"image_size: expected an integer in [8, {MAX_IMAGE_SIZE}], got {image_size!r}")
         lo, hi = (num_objects, num_objects) if isinstance(num_objects, (int, np.integer)) \
             else tuple(num_objects)
         if not (1 <= lo <= hi <= MAX_OBJECTS_PER_SCENE):
@@ -482,8 +483,8 @@ class PushEnv(gym.Env):
     def _size(self, size: int | None) -> int:
         if size is None:
             return self.image_size
-        if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 1 <= size <= 1024:
-            raise ValueError(f"size: expected an integer in [1, 1024], got {size!r}")
+        if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 1 <= size <= MAX_IMAGE_SIZE:
+            raise ValueError(f"size: expected an integer in [1, {MAX_IMAGE_SIZE}], got {size!r}")
         return int(size)
 
     # ------------------------------------------------------------------ ground truth
