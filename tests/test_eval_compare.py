@@ -129,3 +129,15 @@ def test_single_episode_tasks_are_flagged():
     out = compare_methods(a, b, "visual_mpc", "servo", resamples=500)
     assert out["single_episode_tasks"] == {"a": 0, "b": 2}
     assert "B has one episode in 2 of 2 tasks" in format_comparison(out)
+
+
+def test_single_episode_sides_enter_the_episode_interval_as_constants():
+    a = results({"t0": [1.0, 3.0, 2.0, 4.0]})
+    b = results({"t0": [0.5]}, label="servo")
+    out = compare_methods(a, b, "visual_mpc", "servo", resamples=2000)
+    lo, hi = out["difference"]["ci95_repeats"]
+    # B - A = 0.5 - (a resampled mean of A), and those means lie in [1, 4]
+    assert out["difference"]["mean"] == -2.0
+    assert -3.5 <= lo < -2.0 < hi <= -0.5
+    one_each = compare_methods(results({"t0": [1.0]}), results({"t0": [0.5]}), "visual_mpc", "visual_mpc")
+    assert one_each["difference"]["ci95_repeats"] == [-0.5, -0.5]

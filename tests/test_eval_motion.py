@@ -241,5 +241,5 @@ def test_model_eval_rank_actions_reports_regret(tmp_path, short_suite, capsys):
     assert ranking["choices"] == 9 and ranking["windows"] == 4 and ranking["neighbourhood"] == 2.0
     assert ranking["decisive"] > 0  # the servo's push: where the pusher goes matters
     assert ranking["regret"] >= 0.0 and -1.0 <= ranking["spearman"] <= 1.0
-    with pytest.raises(ValueError, match="--rank-actions"):
-        main(["model-eval", "--tasks", str(tasks), "--rank-actions", "1", "--json", str(out)])
+    assert main(["model-eval", "--tasks", str(tasks), "--rank-actions", "1", "--json", str(out)]) == 2
+    assert capsys.readouterr().err.startswith("vfmpc model-eval: error: --rank-actions: expected 0 (off)")

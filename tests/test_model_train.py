@@ -316,3 +316,39 @@ def test_more_masks_start_from_the_trained_models_prediction(tmp_path, train_set
     with pytest.raises(CheckpointError, match="init_from"):  # fewer masks than the trained model
         train(tmp_path / "narrow", CDNAConfig(image_size=SIZE, width=0.25, num_masks=3),
               settings(steps=2, init_from=str(base / "model.pt")), train_set, val_set, progress=False)
+
+
+def test_tensorboard_logging_is_asked_for_and_needs_its_package(tmp_path, shards, monkeypatch, capsys):
+    import types
+
+    from vfmpc.cli import main
+
+    monkeypatch.setenv("VFMPC_THREADS", "1")
+    run = tmp_path / "run"
+    argv = ["train", "--data", str(shards), "--out", str(run), "--steps", "2", "--batch", "4", "--seq-len", str(SEQ),
+            "--width", "0.25", "--val-every", "2", "--val-sequences", "4", "--quiet", "--tensorboard"]
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # as if the package were not installed
+    assert main(argv) == 2
+    assert capsys.readouterr().err == ("vfmpc train: error: --tensorboard: the tensorboard package is not "
+                                       "installed (pip install 'vfmpc[tensorboard]')\n")
+    assert not run.exists()  # refused before anything was loaded or written
+    logged: list[tuple] = []
+
+    class Writer:  # stands in for torch's SummaryWriter and records what it is given
+        def __init__(self, logdir: str) -> None:
+            logged.append(("logdir", logdir))
+
+        def add_scalar(self, key: str, value: float, step: int) -> None:
+            assert np.isfinite(value)
+            logged.append((key, step))
+
+        def close(self) -> None:
+            logged.append(("closed",))
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=Writer))
+    assert main(argv) == 0
+    assert logged[0] == ("logdir", str(run / "tensorboard")) and logged[-1] == ("closed",)
+    assert {("loss", 1), ("loss", 2), ("image_loss", 2), ("val_psnr_h3", 2)} <= set(logged)
+    logged.clear()
+    assert main(argv[:-1] + ["--steps", "3"]) == 0  # without the flag: no writer at all
+    assert logged == []

@@ -8,9 +8,10 @@ Two 95 % intervals come with it, from a seeded bootstrap:
 
 - ``ci95_repeats``: the suite held fixed, the episodes of each task resampled (with
   replacement, separately for A and B): the uncertainty of the difference that comes from
-  the episodes' spread on these tasks;
-- ``ci95_tasks``: the tasks resampled too: the uncertainty for tasks drawn like these. It is
-  usually the wider one, and the one to quote when choosing a checkpoint or a setting.
+  the episodes' spread on these tasks (``scipy.stats.bootstrap``, percentile interval);
+- ``ci95_tasks``: the tasks resampled too, then the episodes of each drawn task (two levels):
+  the uncertainty for tasks drawn like these. It is usually the wider one, and the one to
+  quote when choosing a checkpoint or a setting.
 
 A side with one episode of a task contributes no spread there (``single_episode_tasks``
 counts them): right for a deterministic method such as ``servo``, an underestimate for a
@@ -55,6 +56,34 @@ def _per_task_finals(summary: Mapping[str, Any], label: str, name: str) -> dict[
     return {task: np.asarray(values, np.float64) for task, values in finals.items()}
 
 
+def _episode_interval(fa: dict[str, np.ndarray], fb: dict[str, np.ndarray], tasks: list[str], resamples: int,
+                      rng: np.random.Generator) -> list[float]:
+    """The percentile 95 % interval of the mean over tasks of ``mean_B - mean_A`` with the
+    suite held fixed: scipy's bootstrap with one sample per (task, side), each resampled on
+    its own. A side with one episode of a task has nothing to resample (scipy needs two
+    observations per sample): it enters the statistic as a constant."""
+    from scipy.stats import bootstrap
+
+    samples, signs, constant = [], [], 0.0
+    for task in tasks:
+        for values, sign in ((fb[task], 1.0), (fa[task], -1.0)):
+            if len(values) > 1:
+                samples.append(values)
+                signs.append(sign)
+            else:
+                constant += sign * float(values[0])
+    if not samples:
+        difference = constant / len(tasks)
+        return [difference, difference]
+
+    def statistic(*resampled: np.ndarray, axis: int = -1) -> np.ndarray:
+        return (constant + sum(s * np.mean(x, axis=axis) for s, x in zip(signs, resampled))) / len(tasks)
+
+    result = bootstrap(samples, statistic, n_resamples=resamples, confidence_level=0.95, method="percentile",
+                       vectorized=True, rng=rng)
+    return [float(result.confidence_interval.low), float(result.confidence_interval.high)]
+
+
 def compare_methods(
     a: Mapping[str, Any],
     b: Mapping[str, Any],
@@ -79,15 +108,16 @@ def compare_methods(
         raise ValueError(f"tasks differ: only in {a_name}: {only_a or 'none'}; only in {b_name}: {only_b or 'none'}")
     tasks = [t for t in fa]  # A's order: the suite's
     rng = np.random.default_rng(seed)
+    ci_repeats = _episode_interval(fa, fb, tasks, resamples, rng)
 
     def resampled_means(values: np.ndarray) -> np.ndarray:
         picks = rng.integers(0, len(values), size=(resamples, len(values)))
         return values[picks].mean(axis=1)
 
-    # [R, T]: per resample, each task's mean difference with its episodes resampled
+    # Two levels, which scipy's bootstrap does not do: the tasks resampled, and within each
+    # drawn task its episodes. [R, T]: per resample, each task's difference of resampled means.
     diffs = np.stack([resampled_means(fb[t]) - resampled_means(fa[t]) for t in tasks], axis=1)
     task_picks = rng.integers(0, len(tasks), size=(resamples, len(tasks)))
-    over_repeats = diffs.mean(axis=1)
     over_tasks = np.take_along_axis(diffs, task_picks, axis=1).mean(axis=1)
     per_task = [
         {"task": t, "a_mean": float(fa[t].mean()), "b_mean": float(fb[t].mean()),
@@ -104,7 +134,7 @@ def compare_methods(
         "per_task": per_task,
         "difference": {
             "mean": difference,
-            "ci95_repeats": [float(v) for v in np.percentile(over_repeats, [2.5, 97.5])],
+            "ci95_repeats": ci_repeats,
             "ci95_tasks": [float(v) for v in np.percentile(over_tasks, [2.5, 97.5])],
             "resamples": resamples,
             "seed": seed,

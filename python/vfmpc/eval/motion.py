@@ -271,20 +271,13 @@ def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: fl
             "horizon": int(windows[0].actions.shape[0])}
 
 
-def _average_ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks 0..n-1 of ``x``, ties given their average rank (as Spearman's rho needs)."""
-    order = np.argsort(x, kind="stable")
-    ranks = np.empty(len(x), np.float64)
-    ranks[order] = np.arange(len(x))
-    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
-    return (np.bincount(inverse, weights=ranks) / counts)[inverse]
-
-
 def _spearman(a: np.ndarray, b: np.ndarray) -> float:
-    ra, rb = _average_ranks(a), _average_ranks(b)
-    ra, rb = ra - ra.mean(), rb - rb.mean()
-    denom = np.sqrt((ra ** 2).sum() * (rb ** 2).sum())
-    return float((ra * rb).sum() / denom) if denom > 0 else 0.0
+    """Spearman's rank correlation; 0 where either side is all ties (no order to agree with)."""
+    from scipy.stats import spearmanr
+
+    if len(a) < 2 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return 0.0
+    return float(spearmanr(a, b).statistic)
 
 
 def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "logprob",

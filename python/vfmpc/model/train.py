@@ -281,12 +281,20 @@ class CsvLog:
         self.file.close()
 
 
-def open_tensorboard(out: Path) -> Any:
+def tensorboard_writer() -> Any:
+    """torch's TensorBoard ``SummaryWriter`` class; an ``InputError`` saying how to install
+    the optional package where it is missing (``pip install 'vfmpc[tensorboard]'``)."""
     try:
-        from torch.utils.tensorboard import SummaryWriter  # needs the optional tensorboard package
-    except Exception:
-        return None
-    return SummaryWriter(str(out / "tensorboard"))
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise InputError("--tensorboard: the tensorboard package is not installed "
+                         "(pip install 'vfmpc[tensorboard]')") from None
+    return SummaryWriter
+
+
+def open_tensorboard(out: Path) -> Any:
+    """A TensorBoard writer logging into ``out/tensorboard``."""
+    return tensorboard_writer()(str(out / "tensorboard"))
 
 
 # ---------------------------------------------------------------- validation
@@ -349,9 +357,11 @@ def train(
     device: str | torch.device | None = None,
     progress: bool = True,
     ranks: Dist | None = None,
+    tensorboard: bool = False,
 ) -> TrainResult:
     """Train (or continue training) into `out_dir`; returns after `settings.steps` steps or
-    when `max_minutes` of wall time have passed (a checkpoint is written either way)."""
+    when `max_minutes` of wall time have passed (a checkpoint is written either way).
+    ``tensorboard``: also log the losses and validation scores to `out_dir`/tensorboard."""
     ranks = ranks or Dist()
     if settings.world_size != ranks.world:
         raise ValueError(f"settings.world_size {settings.world_size} differs from the process group ({ranks.world})")
@@ -423,7 +433,7 @@ def train(
         save_weights(out / WEIGHTS_NAME, config, model.state_dict())
 
     log = CsvLog(out / LOG_NAME, start_step if resume else None) if ranks.main else None
-    board = open_tensorboard(out) if ranks.main else None
+    board = open_tensorboard(out) if tensorboard and ranks.main else None
     if ranks.main:
         (out / "config.json").write_text(json.dumps({"model": config.to_dict(), "train": _settings_dict(settings),
                                                      "parameters": count_parameters(model)}, indent=2))
@@ -567,6 +577,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "instead of loading all images up front")
     parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this much wall time")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (unset: CUDA when available)")
+    parser.add_argument("--tensorboard", action="store_true",
+                        help="also log the losses and validation scores to OUT/tensorboard "
+                        "(needs pip install 'vfmpc[tensorboard]')")
     parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
 
 
@@ -589,6 +602,8 @@ def run(args: argparse.Namespace) -> int:
                 motion_weight=args.motion_weight,
             )
             choose_device(args.device)
+            if args.tensorboard:  # before loading the data: fail fast without the package
+                tensorboard_writer()
             if args.init is not None:
                 resolve_checkpoint(args.init)
             if args.resume and not (Path(args.out) / CHECKPOINT_NAME).is_file():  # before loading the data
@@ -612,7 +627,7 @@ def run(args: argparse.Namespace) -> int:
                   f"validation, {count_parameters(CDNA(config))} parameters, {torch.get_num_threads()} threads, "
                   f"world size {ranks.world}", file=sys.stderr)
         result = train(args.out, config, settings, train_set, val_set, resume=args.resume, device=args.device,
-                       progress=not args.quiet, ranks=ranks)
+                       progress=not args.quiet, ranks=ranks, tensorboard=args.tensorboard)
         if ranks.main:
             status = "done" if result.finished else "stopped at the time limit (resume with --resume)"
             val = ", ".join(f"{k}={v:.4g}" for k, v in result.val.items())
