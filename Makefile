@@ -10,7 +10,7 @@ PY_LIBDIR := $(shell python3 -c "import sysconfig; print(sysconfig.get_config_va
 export LD_LIBRARY_PATH := $(PY_LIBDIR):$(LD_LIBRARY_PATH)
 export PYO3_PYTHON := $(abspath $(PY))
 
-.PHONY: setup build browser-deps test test-rust test-py demo serve bench clean
+.PHONY: setup build browser-deps test test-rust test-py demo serve bench clean wheel wheel-check
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -50,6 +50,25 @@ demo: build
 
 serve: build
 	$(VENV)/bin/vfmpc serve --open
+
+# The abi3 wheel (one for every CPython >= 3.11), what `pip install dist/vfmpc-*.whl` takes.
+wheel: $(STAMP)
+	rm -f dist/vfmpc-*.whl
+	VIRTUAL_ENV=$(abspath $(VENV)) $(VENV)/bin/maturin build --release --out dist
+
+# The README's pip route: the wheel and its dependencies (torch from pip's cache) into a fresh
+# venv whose PATH has no Rust, then the import and the command line.
+WHEEL_VENV := dist/venv
+# WHEEL_PIP_FLAGS=--no-deps: the wheel alone (a quick look where torch is not in pip's cache)
+WHEEL_PIP_FLAGS ?=
+wheel-check: wheel
+	rm -rf $(WHEEL_VENV)
+	python3 -m venv $(WHEEL_VENV)
+	cd /tmp && env PATH=$(abspath $(WHEEL_VENV))/bin:/usr/bin:/bin sh -ec '\
+	  if command -v cargo || command -v rustc; then echo "Rust is on PATH: this check needs a PATH without it"; exit 1; fi; \
+	  pip install $(WHEEL_PIP_FLAGS) $(abspath dist)/vfmpc-*.whl; \
+	  python -c "from vfmpc import CEMPlanner; print(CEMPlanner)"; \
+	  vfmpc --version'
 
 bench: build
 	cargo bench
