@@ -23,6 +23,7 @@ EPILOG = """typical use:
   vfmpc train --data data --out run --steps 5000
   vfmpc model-eval --data data --checkpoint run/model.pt --json scores.json
   vfmpc eval --checkpoint run/model.pt --json results.json --gif gifs
+  vfmpc serve --open                  click a pixel and its goal in the browser
 
 'vfmpc COMMAND --help' lists a command's options with their defaults."""
 

@@ -18,7 +18,7 @@ __all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default: this machine only)")
+    parser.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1: this machine only)")
     parser.add_argument("--port", type=int, default=8765, help="port (0: a free one)")
     parser.add_argument("--checkpoint", default="default", help="model checkpoint path, or 'default'")
     parser.add_argument("--tasks", default="default", help=f"the scenes offered: a task file or a suite ({', '.join(BUILTIN_SUITES)})")
@@ -27,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="another name this server answers to in the Host header (repeatable; "
                              "default: the --host, localhost and loopback addresses)")
     parser.add_argument("--open", action="store_true", help="open the page in the default web browser")
+    parser.add_argument("--quiet", "--no-progress", action="store_true", help="log only the server's errors")
 
 
 def _listen(host: str, port: int) -> socket.socket:
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         import webbrowser
 
         webbrowser.open(url)
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="error" if args.quiet else "warning", lifespan="on"))
     try:
         server.run(sockets=[sock])
     finally:
