@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from vfmpc import propagate_cdna
-from vfmpc.control import CEMSchedule, VisualMPC, VisualMPCOptions
+from vfmpc.control import CEMSchedule, FlowTracker, VisualMPC, VisualMPCOptions
 
 SIZE = 32
 GAIN = 1.5  # pixels per step at |action| = 1 (kernel radius 2 covers it)
@@ -190,8 +190,9 @@ def test_settings_are_overridable_and_validated():
         VisualMPC(predictor, {"cost": "distance"})
     with pytest.raises(ValueError, match="elites"):
         VisualMPC(predictor, schedule=CEMSchedule(elites=30))
-    with pytest.raises(ValueError, match="tracker"):
-        VisualMPC(predictor).reset(None, world.observe(), np.zeros((1, 2)), np.zeros((1, 2)), None)
+    # reset without a tracker makes the default one, for pixels at the observation's resolution
+    tracker = VisualMPC(predictor).default_tracker(world.observe())
+    assert isinstance(tracker, FlowTracker) and tracker.image_size == SIZE and tracker.size == 256
     with pytest.raises(ValueError, match="pixels/goals"):
         VisualMPC(predictor).reset(None, world.observe(), np.zeros((1, 2)), np.zeros((2, 2)), WorldTracker(world))
 

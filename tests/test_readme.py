@@ -1,5 +1,6 @@
-"""What the README promises: its Python example runs as written (part of the API contract), and
+"""What the README promises: its Python examples run as written (part of the API contract), and
 the extension is one build for every CPython from 3.11 on."""
+import os
 import re
 import subprocess
 import sys
@@ -22,3 +23,19 @@ def test_the_extension_is_built_for_the_stable_abi():
     import vfmpc._core
 
     assert vfmpc._core.__file__.endswith(".abi3.so"), vfmpc._core.__file__
+
+
+def test_readme_own_loop_runs_visual_mpc_on_the_gymnasium_env():
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S) if "gym.make" in b]
+    assert len(blocks) == 1, "README: one example of visual MPC in your own loop"
+    code = blocks[0]
+    lines = [line for line in code.splitlines() if line.strip()]
+    assert len(lines) <= 12, f"the own-loop example has {len(lines)} lines"
+    assert "from_checkpoint(\"default\")" in code and "mpc.act(obs)" in code
+    env = {**os.environ, "VFMPC_THREADS": "1"}  # the printed figures are for one thread
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr
+    start, final = map(float, re.fullmatch(r"([\d.]+) px -> ([\d.]+) px from the goal\n", result.stdout).groups())
+    assert final < 0.5 * start  # the shipped model pushes the pixel most of the way
+    promised = re.search(r"prints `([\d.]+ px -> [\d.]+ px from the goal)`", README.read_text()).group(1)
+    assert result.stdout.strip() == promised

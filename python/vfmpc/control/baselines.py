@@ -103,7 +103,7 @@ class MoveToGoal(Controller):
     def reset(self, env, obs, pixels, goals, tracker=None) -> None:
         super().reset(env, obs, pixels, goals, tracker)
         height = float(np.asarray(obs["state"])[2])
-        self.target = pixel_to_plane(env, self.goals[:1], height)[0]
+        self.target = pixel_to_plane(self.env, self.goals[:1], height)[0]
 
     def _act(self, env: Any, obs: dict) -> np.ndarray:
         return _displacement_action(env, self.target - np.asarray(env.pusher_xy), _action_dim(env))
@@ -146,7 +146,6 @@ class OracleMPC(CEMController):
 
     def reset(self, env, obs, pixels, goals, tracker=None) -> None:
         super().reset(env, obs, pixels, goals, tracker)
-        self.env = env
         self.image_size = int(np.asarray(obs["image"]).shape[0])
 
     def _score(self, actions: np.ndarray, iteration: int) -> tuple[np.ndarray, dict[str, Any]]:

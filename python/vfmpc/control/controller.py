@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from vfmpc.control.tracking import PixelTracker
+from vfmpc.control.tracking import FlowTracker, PixelTracker
 
 __all__ = ["Controller", "PlanRecord", "CEMSchedule", "CEMController", "BestSample"]
 
@@ -29,8 +29,17 @@ class Controller:
     """One closed-loop policy. ``reset`` starts an episode; ``act`` returns the next action.
 
     ``pixels``/``goals`` are float64 ``[P, 2]`` (row, col) at the task resolution. Controllers
-    that follow the designated pixels (``uses_tracker``) get a ``PixelTracker`` in ``reset``.
-    ``timings`` collects one dict of seconds per planning step; ``plans`` one ``PlanRecord``.
+    that follow the designated pixels (``uses_tracker``) take a ``PixelTracker`` in ``reset``,
+    or make the default one. ``timings`` collects one dict of seconds per planning step;
+    ``plans`` one ``PlanRecord``. ``close`` (or leaving a ``with`` block) ends the episode's
+    worker threads; it is optional, and the controller can be reset again afterwards.
+
+    .. code-block:: python
+
+        with VisualMPC.from_checkpoint("default") as mpc:
+            mpc.reset(env, obs, pixels, goals)     # env may be gymnasium.make("vfmpc/Push-v0")
+            for _ in range(15):
+                obs, *_ = env.step(mpc.act(obs))
     """
 
     name = "controller"
@@ -43,6 +52,8 @@ class Controller:
         self.pixels = np.zeros((0, 2))
         self.goals = np.zeros((0, 2))
         self.t = 0
+        self.env: Any = None
+        self._started = False
 
     def reset(
         self,
@@ -52,6 +63,14 @@ class Controller:
         goals: np.ndarray,
         tracker: PixelTracker | None = None,
     ) -> None:
+        """Start an episode in ``env`` (a ``PushEnv``, or the Gymnasium wrappers that
+        ``gymnasium.make`` puts around one) at its observation ``obs``: move the designated
+        ``pixels`` to their ``goals`` (float ``[P, 2]``, row, col, at the observation's
+        resolution). ``tracker`` follows the pixels for a controller that uses one; without
+        it, ``default_tracker`` makes one."""
+        from vfmpc.sim.points import push_env
+
+        env = push_env(env)
         pixels = np.asarray(pixels, dtype=np.float64)
         goals = np.asarray(goals, dtype=np.float64)
         if pixels.ndim != 2 or pixels.shape[1] != 2 or pixels.shape != goals.shape:
@@ -59,17 +78,36 @@ class Controller:
                 f"pixels/goals: expected two float [P, 2] arrays, got {pixels.shape} and {goals.shape}"
             )
         if self.uses_tracker and tracker is None:
-            raise ValueError(f"tracker: the {self.name} controller needs a pixel tracker")
+            tracker = self.default_tracker(obs)
         self.pixels = pixels.copy()
         self.goals = goals.copy()
         self.tracker = tracker
         if tracker is not None:
             tracker.reset(env, obs, pixels)
+        self.env = env
         self.timings = []
         self.plans = []
         self.t = 0
+        self._started = True
 
-    def act(self, env: Any, obs: dict) -> np.ndarray:
+    def default_tracker(self, obs: dict) -> PixelTracker:
+        """The project's tracker: DIS optical flow on the camera at 256x256 (``FlowTracker``),
+        for pixels at the resolution of the observation ``obs``."""
+        return FlowTracker(int(np.asarray(obs["image"]).shape[0]))
+
+    def act(self, *args: Any) -> np.ndarray:
+        """``act(obs)``: the next action, float32 ``[A]``, for the observation ``obs`` of the
+        env given to ``reset``. (``act(env, obs)`` names the env; the evaluation's older form.)"""
+        from vfmpc.sim.points import push_env
+
+        if len(args) == 1:
+            env, obs = self.env, args[0]
+        elif len(args) == 2:
+            env, obs = push_env(args[0]), args[1]
+        else:
+            raise TypeError(f"act: expected (obs) or (env, obs), got {len(args)} arguments")
+        if not self._started:
+            raise ValueError("act: call reset(env, obs, pixels, goals) first")
         action = np.asarray(self._act(env, obs), dtype=np.float32)
         self.t += 1
         return action
@@ -79,6 +117,12 @@ class Controller:
 
     def close(self) -> None:
         """Release worker threads; the controller may be reset and used again afterwards."""
+
+    def __enter__(self) -> "Controller":
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,8 @@ images and actions, not on the pixels), as the paper overlapped flow on the CPU 
 """
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -102,10 +104,38 @@ class VisualMPC(CEMController):
     overlap_tracking: track on a worker thread while the model runs.
     record: keep the best plan's predicted frames and pixel distribution for GIFs.
     seed: CEM sampling seed.
+
+    ``VisualMPC.from_checkpoint("default")`` loads the shipped model and takes every option
+    by name; ``reset`` without a tracker makes the default one (``FlowTracker``).
     """
 
     name = "visual_mpc"
     uses_tracker = True
+    # The keyword arguments of __init__ besides the predictor and the two option objects.
+    _OWN_OPTIONS = ("pixel_weights", "overlap_tracking", "record", "seed")
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: str | os.PathLike[str] = "default", *, device: str | None = None,
+                        **options: Any) -> "VisualMPC":
+        """Visual MPC planning with the video model of ``checkpoint`` (``"default"``: the one
+        shipped inside the package; else a path that ``vfmpc train`` wrote). ``options`` are
+        named like the fields of ``VisualMPCOptions`` (``cost``, ``goal_sigma``, ``eps``,
+        ``step_weights``, ``neighbourhood``) and ``CEMSchedule`` (``horizon``,
+        ``first_samples``, ``action_limit``, ...) and like ``VisualMPC``'s own
+        ``pixel_weights``, ``overlap_tracking``, ``record`` (off here: the plan pictures cost
+        time) and ``seed``. ``device``: where the model runs (unset: CUDA when available)."""
+        from vfmpc.model import load_predictor
+
+        visual_fields = [f.name for f in dataclasses.fields(VisualMPCOptions)]
+        schedule_fields = [f.name for f in dataclasses.fields(CEMSchedule)]
+        known = (*visual_fields, *schedule_fields, *cls._OWN_OPTIONS)
+        unknown = sorted(set(options) - set(known))
+        if unknown:
+            raise TypeError(f"from_checkpoint: unknown option {unknown[0]!r} (options: {', '.join(known)})")
+        visual = VisualMPCOptions(**{k: v for k, v in options.items() if k in visual_fields})
+        schedule = CEMSchedule(**{k: v for k, v in options.items() if k in schedule_fields})
+        own = {"record": False, **{k: v for k, v in options.items() if k in cls._OWN_OPTIONS}}
+        return cls(load_predictor(checkpoint, device=device), visual, schedule, **own)
 
     def __init__(
         self,

@@ -70,6 +70,9 @@ def rescale_pixels(pixels: np.ndarray, from_size: int, to_size: int) -> np.ndarr
 
 def ground_truth_pixels(env: Any, points: Sequence[DesignatedPoint], size: int | None = None) -> np.ndarray:
     """The simulator's projection of the designated body points, float64 ``[P, 2]``."""
+    from vfmpc.sim.points import push_env
+
+    env = push_env(env)
     world = np.stack([np.asarray(env.body_point(p.object, p.local), dtype=np.float64) for p in points])
     return np.asarray(env.project(world, size=size), dtype=np.float64).reshape(len(points), 2)
 
@@ -238,9 +241,11 @@ class FlowTracker:
     # -- frames -----------------------------------------------------------------------------
     def capture(self, env: Any, obs: dict) -> np.ndarray:
         """The RGB frame to track on (reads the camera at ``size`` when it differs)."""
+        from vfmpc.sim.points import push_env
+
         if self.size == self.image_size:
             return _check_rgb(obs["image"])
-        return _check_rgb(env.render_camera(self.size))
+        return _check_rgb(push_env(env).render_camera(self.size))
 
     def _prepare(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         frame = _check_rgb(frame)

@@ -159,7 +159,7 @@ def run_episode(
     tic = time.perf_counter()
     try:
         for _ in range(config.steps or task.steps):
-            action = controller.act(env, obs)
+            action = controller.act(obs)
             log.actions.append([round(float(a), 6) for a in action])
             obs, _, terminated, log.truncated, info = env.step(action)
             log.truth = ground_truth_pixels(env, task.designated, size)

@@ -141,7 +141,7 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
     for k in range(total):
         if grid is not None and k <= total - horizon:  # later steps start no window
             choice_ends.append(simulated_pixels(env, task.designated, size, grid))
-        action = np.asarray(policy.act(env, obs), np.float32) * np.float32(speed)
+        action = np.asarray(policy.act(obs), np.float32) * np.float32(speed)
         obs, _, terminated, truncated, _ = env.step(action)
         actions.append(action)
         images.append(np.asarray(obs["image"]).copy())

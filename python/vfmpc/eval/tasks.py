@@ -89,6 +89,8 @@ class Task:
     def resolve(self, env: Any, image_size: int) -> tuple[np.ndarray, np.ndarray]:
         """Initial designated pixels and goal pixels, float64 ``[P, 2]``, for the scene that
         ``env`` has just been reset to."""
+        from vfmpc.sim.points import goal_pixel
+
         start = ground_truth_pixels(env, self.designated, image_size)
         goals = np.empty_like(start)
         for i, (goal, point) in enumerate(zip(self.goals, self.designated)):
@@ -97,11 +99,7 @@ class Task:
             elif goal.kind == "pixel":
                 goals[i] = goal.value
             else:
-                world = np.asarray(goal.value, np.float64)
-                if world.size == 2:
-                    height = float(np.asarray(env.body_point(point.object, point.local))[2])
-                    world = np.append(world, height)
-                goals[i] = np.asarray(env.project(world[None], size=image_size)).reshape(2)
+                goals[i] = goal_pixel(env, point.object, point.local, world=goal.value, size=image_size)
         return start, goals
 
 

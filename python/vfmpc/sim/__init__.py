@@ -14,6 +14,7 @@ import gymnasium as gym  # noqa: E402
 
 from vfmpc.sim.env import (CONTROL_DT, MAX_STEP, NUM_ROBOTS, PushEnv, SimState)  # noqa: E402
 from vfmpc.sim.objects import FAMILIES, SHAPES, classify_object  # noqa: E402
+from vfmpc.sim.points import designate, goal_pixel, push_env  # noqa: E402
 from vfmpc.sim.scene import BIN_HALF, ObjectSpec, Scene, sample_scene  # noqa: E402
 
 ENV_ID = "vfmpc/Push-v0"
@@ -21,4 +22,5 @@ if ENV_ID not in gym.registry:
     gym.register(id=ENV_ID, entry_point="vfmpc.sim.env:PushEnv")
 
 __all__ = ["PushEnv", "SimState", "Scene", "ObjectSpec", "sample_scene", "classify_object",
-           "SHAPES", "FAMILIES", "BIN_HALF", "CONTROL_DT", "MAX_STEP", "NUM_ROBOTS", "ENV_ID"]
+           "SHAPES", "FAMILIES", "BIN_HALF", "CONTROL_DT", "MAX_STEP", "NUM_ROBOTS", "ENV_ID",
+           "designate", "goal_pixel", "push_env"]
