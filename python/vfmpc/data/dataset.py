@@ -13,7 +13,7 @@ from vfmpc.data.shards import ShardError, list_shards, read_header
 from vfmpc.errors import InputError, InputNotFoundError
 
 
-def episode_frames(root: str | os.PathLike, flag: str = "root") -> int:
+def frames_per_episode(root: str | os.PathLike, flag: str = "root") -> int:
     """The fewest frames per episode over the shards in ``root``, the longest window a
     dataset of it can hold; ``InputNotFoundError``/``InputError`` naming ``flag`` if ``root``
     is not a folder of shards, ``ShardError`` if a shard cannot be read."""

@@ -195,7 +195,7 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
 
 def run(args: argparse.Namespace) -> int:
     from vfmpc.data import PushDataset
-    from vfmpc.data.dataset import episode_frames
+    from vfmpc.data.dataset import frames_per_episode
 
     configure_threads()
     horizons = parse_horizons(args.horizons)
@@ -206,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
     if args.tasks is not None:
         return _run_motion(args, horizons[0])
     seq_len = CONTEXT_FRAMES + max(horizons)
-    frames = episode_frames(args.data, "--data")
+    frames = frames_per_episode(args.data, "--data")
     if seq_len > frames:
         raise InputError(f"--horizons {args.horizons}: horizon {max(horizons)} needs {seq_len} frames per sequence "
                          f"({CONTEXT_FRAMES} context + {max(horizons)}), the episodes in {args.data} have {frames}; "

@@ -585,7 +585,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from vfmpc.data import PushDataset
-    from vfmpc.data.dataset import episode_frames
+    from vfmpc.data.dataset import frames_per_episode
 
     ranks = init_distributed()
     succeeded = False
@@ -609,7 +609,7 @@ def run(args: argparse.Namespace) -> int:
             if args.resume and not (Path(args.out) / CHECKPOINT_NAME).is_file():  # before loading the data
                 raise InputNotFoundError(f"--resume: no checkpoint at {Path(args.out) / CHECKPOINT_NAME} "
                                          "(start the run without --resume)")
-            frames = episode_frames(args.data, "--data")
+            frames = frames_per_episode(args.data, "--data")
             if args.seq_len > frames:
                 raise InputError(f"--seq-len: {args.seq_len} frames per sequence, but the episodes in {args.data} "
                                  f"have {frames}")
