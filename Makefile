@@ -10,7 +10,7 @@ PY_LIBDIR := $(shell python3 -c "import sysconfig; print(sysconfig.get_config_va
 export LD_LIBRARY_PATH := $(PY_LIBDIR):$(LD_LIBRARY_PATH)
 export PYO3_PYTHON := $(abspath $(PY))
 
-.PHONY: setup build browser-deps test test-rust test-py demo serve bench clean wheel wheel-check
+.PHONY: setup build browser-deps test test-rust test-py demo serve bench clean wheel wheel-check pictures
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -50,6 +50,13 @@ demo: build
 
 serve: build
 	$(VENV)/bin/vfmpc serve --open
+
+# The README's pictures: the default suite with every method (seed 0, the shipped model), the
+# distance per step of all of them, and visual_mpc's GIF of push00.
+pictures: build
+	VFMPC_THREADS=1 $(VENV)/bin/vfmpc eval --tasks default --seed 0 --quiet --json results/pictures/eval.json \
+	  --gif results/pictures/gifs --plot docs/img/distance_per_step.png
+	cp results/pictures/gifs/visual_mpc/push00_r0.gif docs/img/visual_mpc_push00.gif
 
 # The abi3 wheel (one for every CPython >= 3.11), what `pip install dist/vfmpc-*.whl` takes.
 wheel: $(STAMP)

@@ -121,7 +121,7 @@ def evaluate(
                 from vfmpc.viz import write_episode_gif
 
                 out = Path(gif_dir) / _safe_name(spec.label) / f"{task.name}_r{repeat}.gif"
-                write_episode_gif(out, trace, suite.image_size, title=f"{spec.label} {task.name}")
+                write_episode_gif(out, trace, suite.image_size, method=spec.label, task=f"{task.name} r{repeat}")
             if partial is not None:
                 partial.parent.mkdir(parents=True, exist_ok=True)
                 with partial.open("a") as fh:
@@ -202,6 +202,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the controllers' sampling (with --compare: of the bootstrap)")
     parser.add_argument("--json", default=None, help="write the results JSON here")
     parser.add_argument("--gif", default=None, help="write one GIF per episode into this folder")
+    parser.add_argument("--plot", default=None, metavar="PNG",
+                        help="write the distance to the goal per step (per method: the mean and the band of the middle "
+                             "half of the episodes) as a PNG; with --report: of those results")
     parser.add_argument("--cost", choices=("logprob", "distance"), default="logprob",
                         help="visual_mpc's cost: log-probability of the pixel at its goal, or expected distance")
     parser.add_argument("--goal-sigma", type=float, default=0.0,
@@ -248,7 +251,22 @@ def _report_only(args: argparse.Namespace) -> int:
     print(format_report(merged))
     if args.json:
         write_json_atomic(args.json, merged)
+    if args.plot:
+        _write_plot(args.plot, merged)
     return 0
+
+
+def _write_plot(path: str, summary: dict) -> None:
+    """``--plot``: every method's ``distance_per_step`` curves as ``viz.distance_plot``."""
+    from vfmpc.viz import distance_plot, write_png
+
+    curves = {label: [r["distance_per_step"] for r in entry.get("per_task", []) if r.get("distance_per_step")]
+              for label, entry in summary["methods"].items()}
+    curves = {label: episodes for label, episodes in curves.items() if episodes}
+    if not curves:
+        raise InputError("--plot: the results hold no distance_per_step to draw")
+    title = f"suite {summary.get('suite')}, checkpoint {summary.get('checkpoint')}"
+    print(f"plot: {write_png(path, distance_plot(curves, title))}")
 
 
 def _read_results(path: str, flag: str) -> dict:
@@ -293,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
     if args.report and args.compare:
         print("vfmpc eval: error: --report and --compare cannot be combined", file=sys.stderr)
         return 2
+    if args.plot and (args.compare or not args.plot.lower().endswith(".png")):
+        raise InputError(f"--plot {args.plot}: expected a .png path, for an evaluation or --report")
     if not args.compare and (args.compare_methods is not None or args.resamples is not None):
         print("vfmpc eval: error: --compare-methods and --resamples only apply with --compare", file=sys.stderr)
         return 2
@@ -331,4 +351,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"results: {args.json}")
     if args.gif:
         print(f"GIFs: {args.gif}/<method>/<task>_r<repeat>.gif")
+    if args.plot:
+        _write_plot(args.plot, summary)
     return 0

@@ -12,7 +12,6 @@ worker only appends to, so they never wait for the planner.
 """
 from __future__ import annotations
 
-import io
 import secrets
 import threading
 import time
@@ -510,12 +509,8 @@ def predicted_image(episode: Episode, t: int, panel: int) -> np.ndarray | None:
 
 def gif_bytes(episode: Episode, fps: float = 4.0) -> bytes:
     """The episode so far as the evaluation's GIF."""
-    import imageio.v2 as imageio
-
-    from vfmpc.viz import episode_frames
+    from vfmpc.viz import encode_gif, episode_frames
 
     trace = episode.snapshot_trace()
-    frames = episode_frames(trace, episode.image_size, trace.goals)
-    out = io.BytesIO()
-    imageio.mimsave(out, [np.asarray(f, np.uint8) for f in frames], format="GIF", duration=1.0 / fps, loop=0)
-    return out.getvalue()
+    frames = episode_frames(trace, episode.image_size, trace.goals, method=episode.spec.label, task=episode.task.name)
+    return encode_gif(frames, fps)
