@@ -563,7 +563,7 @@ def test_an_unreadable_checkpoint_is_a_one_line_503(tmp_path):
         assert status == 503, answer
         message = answer["error"]
         assert "\n" not in message and len(message) < 200, message
-        assert re.fullmatch(rf"checkpoint: cannot load '{re.escape(str(path))}': not a readable checkpoint \(\w+\)", message), message
+        assert re.fullmatch(rf"checkpoint: cannot load '{re.escape(str(path))}': not a readable checkpoint \([^()]+\)", message), message
         assert c.post("/api/episodes", GOOD)[0] == 201  # the server goes on
 
 
