@@ -153,8 +153,9 @@ def test_model_eval_tasks_scores_several_checkpoints_on_the_same_rollouts(tmp_pa
     for argv, message in ((["--checkpoint", "default,default"], "listed twice"),
                           (["--rollout-speed", "0"], "--rollout-speed"),
                           (["--gif", str(tmp_path / "p2"), "--gif-count", "0"], "--gif-count")):
-        with pytest.raises(ValueError, match=message):
-            main(["model-eval", "--tasks", str(tasks), "--json", str(out), *argv])
+        assert main(["model-eval", "--tasks", str(tasks), "--json", str(out), *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("vfmpc model-eval: error: ") and message in err and err.count("\n") == 1, err
     with pytest.raises(SystemExit):
         main(["model-eval", "--tasks", str(tasks), "--data", str(tmp_path), "--json", str(out)])
     assert "not allowed with" in capsys.readouterr().err
@@ -240,5 +241,5 @@ def test_model_eval_rank_actions_reports_regret(tmp_path, short_suite, capsys):
     assert ranking["choices"] == 9 and ranking["windows"] == 4 and ranking["neighbourhood"] == 2.0
     assert ranking["decisive"] > 0  # the servo's push: where the pusher goes matters
     assert ranking["regret"] >= 0.0 and -1.0 <= ranking["spearman"] <= 1.0
-    with pytest.raises(ValueError, match="--rank-actions"):
-        main(["model-eval", "--tasks", str(tasks), "--rank-actions", "1", "--json", str(out)])
+    assert main(["model-eval", "--tasks", str(tasks), "--rank-actions", "1", "--json", str(out)]) == 2
+    assert capsys.readouterr().err.startswith("vfmpc model-eval: error: --rank-actions: expected 0 (off)")

@@ -23,6 +23,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from vfmpc.errors import InputError
 from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
 from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
 from vfmpc.eval.tasks import BUILTIN_SUITES, TaskSuite, load_tasks
@@ -84,7 +85,7 @@ def evaluate(
     if repeats < 1:
         raise ValueError(f"repeats: expected >= 1, got {repeats}")
     if predictor is not None and int(predictor.image_size) != suite.image_size:
-        raise ValueError(
+        raise InputError(
             f"checkpoint: the model predicts {predictor.image_size}x{predictor.image_size} frames "
             f"but the tasks are at {suite.image_size}x{suite.image_size}"
         )
@@ -120,7 +121,7 @@ def evaluate(
                 from vfmpc.viz import write_episode_gif
 
                 out = Path(gif_dir) / _safe_name(spec.label) / f"{task.name}_r{repeat}.gif"
-                write_episode_gif(out, trace, suite.image_size, title=f"{spec.label} {task.name}")
+                write_episode_gif(out, trace, suite.image_size, method=spec.label, task=f"{task.name} r{repeat}")
             if partial is not None:
                 partial.parent.mkdir(parents=True, exist_ok=True)
                 with partial.open("a") as fh:
@@ -198,17 +199,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--checkpoint", default="default", help="model checkpoint path, or 'default'")
     parser.add_argument("--repeats", type=int, default=1, help="episodes per task and method")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the controllers' sampling (with --compare: of the bootstrap)")
     parser.add_argument("--json", default=None, help="write the results JSON here")
     parser.add_argument("--gif", default=None, help="write one GIF per episode into this folder")
-    parser.add_argument("--cost", choices=("logprob", "distance"), default="logprob")
-    parser.add_argument("--goal-sigma", type=float, default=0.0)
-    parser.add_argument("--tracker", choices=("flow", "oracle"), default="flow")
+    parser.add_argument("--plot", default=None, metavar="PNG",
+                        help="write the distance to the goal per step (per method: the mean and the band of the middle "
+                             "half of the episodes) as a PNG; with --report: of those results")
+    parser.add_argument("--cost", choices=("logprob", "distance"), default="logprob",
+                        help="visual_mpc's cost: log-probability of the pixel at its goal, or expected distance")
+    parser.add_argument("--goal-sigma", type=float, default=0.0,
+                        help="> 0: score a Gaussian neighbourhood of the goal (px) instead of its pixel (logprob)")
+    parser.add_argument("--tracker", choices=("flow", "oracle"), default="flow",
+                        help="how the controllers follow the designated pixels: optical flow, or the simulator")
     parser.add_argument("--track-size", type=int, default=256, help="camera resolution of the flow tracker")
     parser.add_argument("--steps", type=int, default=None, help="override every task's episode length")
     parser.add_argument("--limit", type=int, default=None, help="only the first N tasks")
     parser.add_argument("--no-resume", action="store_true", help="ignore episodes finished by an earlier run")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
         "--report", nargs="+", default=None, metavar="JSON",
         help="run nothing: print one table from results JSONs of the same suite (and write it with --json)",
@@ -223,7 +230,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --compare: the method label to compare (one for both files, or A's,B's); "
              "default: every label the two files share",
     )
-    parser.add_argument("--resamples", type=int, default=None, help="with --compare: bootstrap resamples (default 10000)")
+    parser.add_argument("--resamples", type=int, default=None, help="with --compare: bootstrap resamples (unset: 10000)")
 
 
 def _read_json(path: str, flag: str) -> Any:
@@ -244,7 +251,22 @@ def _report_only(args: argparse.Namespace) -> int:
     print(format_report(merged))
     if args.json:
         write_json_atomic(args.json, merged)
+    if args.plot:
+        _write_plot(args.plot, merged)
     return 0
+
+
+def _write_plot(path: str, summary: dict) -> None:
+    """``--plot``: every method's ``distance_per_step`` curves as ``viz.distance_plot``."""
+    from vfmpc.viz import distance_plot, write_png
+
+    curves = {label: [r["distance_per_step"] for r in entry.get("per_task", []) if r.get("distance_per_step")]
+              for label, entry in summary["methods"].items()}
+    curves = {label: episodes for label, episodes in curves.items() if episodes}
+    if not curves:
+        raise InputError("--plot: the results hold no distance_per_step to draw")
+    title = f"suite {summary.get('suite')}, checkpoint {summary.get('checkpoint')}"
+    print(f"plot: {write_png(path, distance_plot(curves, title))}")
 
 
 def _read_results(path: str, flag: str) -> dict:
@@ -289,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
     if args.report and args.compare:
         print("vfmpc eval: error: --report and --compare cannot be combined", file=sys.stderr)
         return 2
+    if args.plot and (args.compare or not args.plot.lower().endswith(".png")):
+        raise InputError(f"--plot {args.plot}: expected a .png path, for an evaluation or --report")
     if not args.compare and (args.compare_methods is not None or args.resamples is not None):
         print("vfmpc eval: error: --compare-methods and --resamples only apply with --compare", file=sys.stderr)
         return 2
@@ -301,6 +325,8 @@ def run(args: argparse.Namespace) -> int:
         config = EvalConfig(cost=args.cost, goal_sigma=args.goal_sigma, tracker=args.tracker,
                             track_size=args.track_size, steps=args.steps)
         methods = parse_methods(args.methods, config)
+        if args.repeats < 1:
+            raise ValueError(f"repeats: expected >= 1, got {args.repeats}")
         if args.limit is not None:
             if args.limit < 1:
                 raise ValueError(f"limit: expected >= 1, got {args.limit}")
@@ -325,4 +351,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"results: {args.json}")
     if args.gif:
         print(f"GIFs: {args.gif}/<method>/<task>_r<repeat>.gif")
+    if args.plot:
+        _write_plot(args.plot, summary)
     return 0

@@ -44,6 +44,7 @@ default is 3).
 """
 from __future__ import annotations
 
+import sys
 from typing import Any, Sequence
 
 import numpy as np
@@ -93,12 +94,15 @@ def action_grid_sequences(n: int, horizon: int, limit: float | None = None) -> n
 
 
 def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int | None = None,
-                    env: Any = None, speed: float = 1.0, action_grid: int = 0) -> list[MotionWindow]:
+                    env: Any = None, speed: float = 1.0, action_grid: int = 0,
+                    progress: bool = False) -> list[MotionWindow]:
     """Scripted pushes on every task (servo, simulator pixel track); the scored windows.
     ``speed`` scales the servo's actions (0.5: the planner's default half-range bound).
     ``action_grid`` > 0 also rolls out that many points per axis of tied action sequences
     from every window's state (see the module docstring). An env that is not given is made
     here and closed afterwards."""
+    from tqdm import tqdm
+
     from vfmpc.sim import PushEnv
 
     if not isinstance(horizon, (int, np.integer)) or horizon < 1:
@@ -112,7 +116,8 @@ def record_rollouts(suite: TaskSuite, horizon: int = DEFAULT_HORIZON, steps: int
     try:
         if grid is not None and env.action_space.shape != (2,):
             raise ValueError(f"action_grid: ranks planar actions; this env's actions are {env.action_space.shape}")
-        return [w for task in suite.tasks for w in _task_windows(env, task, size, horizon, steps, speed, grid)]
+        tasks = tqdm(suite.tasks, desc="rollouts", unit="task", disable=not progress, file=sys.stderr)
+        return [w for task in tasks for w in _task_windows(env, task, size, horizon, steps, speed, grid)]
     finally:
         if own_env:
             env.close()
@@ -136,7 +141,7 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
     for k in range(total):
         if grid is not None and k <= total - horizon:  # later steps start no window
             choice_ends.append(simulated_pixels(env, task.designated, size, grid))
-        action = np.asarray(policy.act(env, obs), np.float32) * np.float32(speed)
+        action = np.asarray(policy.act(obs), np.float32) * np.float32(speed)
         obs, _, terminated, truncated, _ = env.step(action)
         actions.append(action)
         images.append(np.asarray(obs["image"]).copy())
@@ -220,13 +225,15 @@ def _first_step_rows(pred: Any, window: MotionWindow, min_motion: float) -> list
     return rows
 
 
-def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: float = MIN_MOTION_PX) -> dict[str, Any]:
+def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: float = MIN_MOTION_PX,
+                 progress: bool = False) -> dict[str, Any]:
     """Pixel-motion scores of ``predictor`` on ``windows`` (see the module docstring)."""
+    from tqdm import tqdm
     if not windows:
         raise ValueError("windows: nothing to score (no task had enough steps for the horizon)")
     rows = []
     first_rows: list[tuple[float, float, float]] = []
-    for window in windows:
+    for window in tqdm(windows, desc="motion", unit="window", disable=not progress, file=sys.stderr):
         maps, pred = _predicted_maps(predictor, window)
         predicted = _expected(maps)
         first_rows += _first_step_rows(pred, window, min_motion)
@@ -264,28 +271,23 @@ def score_motion(predictor: Any, windows: Sequence[MotionWindow], min_motion: fl
             "horizon": int(windows[0].actions.shape[0])}
 
 
-def _average_ranks(x: np.ndarray) -> np.ndarray:
-    """Ranks 0..n-1 of ``x``, ties given their average rank (as Spearman's rho needs)."""
-    order = np.argsort(x, kind="stable")
-    ranks = np.empty(len(x), np.float64)
-    ranks[order] = np.arange(len(x))
-    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
-    return (np.bincount(inverse, weights=ranks) / counts)[inverse]
-
-
 def _spearman(a: np.ndarray, b: np.ndarray) -> float:
-    ra, rb = _average_ranks(a), _average_ranks(b)
-    ra, rb = ra - ra.mean(), rb - rb.mean()
-    denom = np.sqrt((ra ** 2).sum() * (rb ** 2).sum())
-    return float((ra * rb).sum() / denom) if denom > 0 else 0.0
+    """Spearman's rank correlation; 0 where either side is all ties (no order to agree with)."""
+    from scipy.stats import spearmanr
+
+    if len(a) < 2 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return 0.0
+    return float(spearmanr(a, b).statistic)
 
 
 def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "logprob",
                   goal_sigma: float = 0.0, neighbourhood: float | None = None,
-                  min_spread: float = MIN_SPREAD_PX) -> dict[str, Any]:
+                  min_spread: float = MIN_SPREAD_PX, progress: bool = False) -> dict[str, Any]:
     """How well ``predictor`` chooses among each window's action grid when its sequences are
     scored as ``VisualMPC`` scores them (default: its default cost and neighbourhood); see
     the module docstring. Windows need ``record_rollouts(..., action_grid=n)``."""
+    from tqdm import tqdm
+
     from vfmpc import score_cdna
     from vfmpc.control.mpc import DEFAULT_NEIGHBOURHOOD, neighbourhood_points
 
@@ -296,7 +298,7 @@ def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "
         raise ValueError("windows: none has an action grid (record_rollouts(..., action_grid=n))")
     rows = []
     tied = nonfinite = 0
-    for w in graded:
+    for w in tqdm(graded, desc="ranking", unit="window", disable=not progress, file=sys.stderr):
         true = np.linalg.norm(w.choice_ends - w.goals[None], axis=2).mean(axis=1)  # [G]
         if true.max() - true.min() < min_spread:
             continue
