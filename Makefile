@@ -5,10 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.deps-installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
-# cargo test/bench link libpython (pyo3 without extension-module); make it findable at run time.
-PY_LIBDIR := $(shell python3 -c "import sysconfig; print(sysconfig.get_config_var('LIBDIR') or '')")
-export LD_LIBRARY_PATH := $(PY_LIBDIR):$(LD_LIBRARY_PATH)
-export PYO3_PYTHON := $(abspath $(PY))
+# cargo test/bench build the kernels without the `python` feature: no pyo3, no libpython.
 
 .PHONY: setup build browser-deps test test-rust test-py demo serve bench clean wheel wheel-check pictures
 
@@ -30,7 +27,7 @@ build: $(STAMP)
 
 setup: build
 
-test-rust: $(STAMP)
+test-rust:
 	cargo test --release
 
 # The browser test drives Debian's Chromium; install it once where we may (CI runs as root).

@@ -1,5 +1,7 @@
 //! Criterion bench of one CEM round (ask + tell) at M = 1000, H = 3, A = 2: tied and untied
-//! actions, full and diagonal covariance, plus the paper's replanning round (M = 20).
+//! actions, full and diagonal covariance, plus the paper's replanning round (M = 20); and
+//! one `ask` at the largest full covariance (D = 256) and coloured-noise horizon (H = 256),
+//! the sizes whose per-value cost grows with D or H.
 use _core::cem::{CemConfig, CemPlanner, CovarianceKind};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use std::hint::black_box;
@@ -35,6 +37,23 @@ fn bench_cem(c: &mut Criterion) {
                 });
             }
         }
+    }
+    group.finish();
+
+    let mut group = c.benchmark_group("cem_ask_at_limits");
+    group.sample_size(10);
+    let limits = [
+        ("full_D256_M300", CovarianceKind::Full, 0.0, 300),
+        ("coloured_H256_M2000", CovarianceKind::Diag, 2.0, 2000),
+    ];
+    for (name, covariance, noise_beta, samples) in limits {
+        let mut cfg = CemConfig::new(1, 256, vec![-1.0], vec![1.0]);
+        cfg.tie_actions = false;
+        cfg.covariance = covariance;
+        cfg.noise_beta = noise_beta;
+        cfg.samples = samples;
+        let mut p = CemPlanner::new(cfg).expect("valid bench configuration");
+        group.bench_function(name, |b| b.iter(|| black_box(p.ask(None, None).expect("ask"))));
     }
     group.finish();
 }

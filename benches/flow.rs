@@ -55,7 +55,7 @@ fn bench_score_cdna(c: &mut Criterion) {
         let (kernels, masks) = cdna_inputs(m);
         let op = CdnaFlow::new(&kernels, &[m, H, C, K, K], &masks, &[m, H, C + 1, SIZE, SIZE]).expect("valid inputs");
         let mut run = |id: BenchmarkId, threads: usize| {
-            _core::threads::set_num_threads(threads);
+            _core::threads::set_num_threads(threads).expect("start the bench thread pool");
             group.bench_function(id, |b| b.iter(|| black_box(score(&op, &pixels, &goals, &options).expect("score"))));
         };
         run(BenchmarkId::new("default_threads", format!("M{m}")), 0);
@@ -64,7 +64,7 @@ fn bench_score_cdna(c: &mut Criterion) {
             run(BenchmarkId::new("threads2", format!("M{m}")), 2);
         }
     }
-    _core::threads::set_num_threads(0);
+    _core::threads::set_num_threads(0).expect("restore the default thread pool");
     group.finish();
 }
 

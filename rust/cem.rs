@@ -14,8 +14,10 @@
 //!
 //! The work per round is `O(M·D²)` sampling plus an `M log M` sort: at M = 1000 and D ≤ 6 it
 //! is tens of microseconds, so it runs on the calling thread; the rayon pool would only add
-//! hand-off latency.
-use crate::error::{CoreError, CoreResult};
+//! hand-off latency. The `O(M·D²)` parts (the Cholesky transform, the elite covariance and
+//! the coloured-noise synthesis) are matrix products through nalgebra's gemm (matrixmultiply),
+//! so even at the size limits below one round takes well under a second.
+use crate::error::{try_filled, CoreError, CoreResult};
 use nalgebra::{DMatrix, DVector};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -24,12 +26,22 @@ use std::cmp::Ordering;
 
 /// Most values one `ask` may produce (`M·H·A`): keeps a typo from exhausting memory.
 pub const MAX_ACTION_VALUES: usize = 1 << 24;
-/// Largest search dimension allowed with a full covariance (the factor is `D×D`).
-pub const MAX_FULL_DIM: usize = 2048;
-/// Longest horizon coloured noise supports (its inverse DFT is `O(H²)` per sample).
-pub const MAX_NOISE_HORIZON: usize = 1024;
-/// Largest magnitude of a bound, `init_std` or `min_std`: squares and ranges stay finite.
-pub const MAX_MAGNITUDE: f64 = 1e150;
+/// Most samples per `ask` (`M`).
+pub const MAX_SAMPLES: usize = 1 << 20;
+/// Longest horizon (`H`), the same limit as the flow kernels'.
+pub const MAX_HORIZON: usize = crate::flow::MAX_STEPS;
+/// Most rounds one `plan` may run (`J`): a mistyped count fails instead of never returning.
+pub const MAX_ITERATIONS: usize = 1000;
+/// Largest search dimension allowed with a full covariance. Sampling costs `O(D)` per value
+/// and every refit factorises the `D×D` covariance (`O(D³)`, up to ten times with jitter
+/// when the fit is rank-deficient); at 256 a round stays below a second at every size the
+/// other limits allow. Beyond it use `"diag"`.
+pub const MAX_FULL_DIM: usize = 256;
+/// Longest horizon coloured noise supports (its synthesis costs `O(H)` per value).
+pub const MAX_NOISE_HORIZON: usize = 256;
+/// Largest magnitude of a bound, `init_std` or `min_std`: the float32 range, so that `mean`
+/// and `std` (float32 like the actions) stay finite; squares and ranges stay finite in f64.
+pub const MAX_MAGNITUDE: f64 = f32::MAX as f64;
 
 /// Shape of the search distribution's covariance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -135,9 +147,7 @@ impl CemConfig {
             ));
         }
         check_counts(self.samples, self.elites)?;
-        if self.iterations < 1 {
-            return Err(CoreError::value("iterations", "must be >= 1, got 0"));
-        }
+        check_iterations(self.iterations)?;
         check_population_size(self.samples, self.horizon * self.action_dim)?;
         if self.covariance == CovarianceKind::Full && self.dim() > MAX_FULL_DIM {
             return Err(CoreError::value(
@@ -158,20 +168,20 @@ impl CemConfig {
             if let Some(v) = init.iter().find(|v| !(**v >= 0.0 && **v <= MAX_MAGNITUDE)) {
                 return Err(CoreError::value(
                     "init_std",
-                    format!("must be in [0, {MAX_MAGNITUDE:e}], got {v}"),
+                    format!("must be in [0, {MAX_MAGNITUDE:e}], got {v:?}"),
                 ));
             }
         }
         if !(self.min_std >= 0.0 && self.min_std <= MAX_MAGNITUDE) {
             return Err(CoreError::value(
                 "min_std",
-                format!("must be in [0, {MAX_MAGNITUDE:e}], got {}", self.min_std),
+                format!("must be in [0, {MAX_MAGNITUDE:e}], got {:?}", self.min_std),
             ));
         }
         if !(self.noise_beta.is_finite() && self.noise_beta >= 0.0) {
             return Err(CoreError::value(
                 "noise_beta",
-                format!("must be finite and >= 0, got {}", self.noise_beta),
+                format!("must be finite and >= 0, got {:?}", self.noise_beta),
             ));
         }
         if self.noise_beta > 0.0 && self.tie_actions {
@@ -189,19 +199,19 @@ impl CemConfig {
         if !(0.0..=1.0).contains(&self.keep_elites) {
             return Err(CoreError::value(
                 "keep_elites",
-                format!("must be in [0, 1], got {}", self.keep_elites),
+                format!("must be in [0, 1], got {:?}", self.keep_elites),
             ));
         }
         if !(self.population_decay > 0.0 && self.population_decay <= 1.0) {
             return Err(CoreError::value(
                 "population_decay",
-                format!("must be in (0, 1], got {}", self.population_decay),
+                format!("must be in (0, 1], got {:?}", self.population_decay),
             ));
         }
         if !(0.0..1.0).contains(&self.momentum) {
             return Err(CoreError::value(
                 "momentum",
-                format!("must be in [0, 1), got {}", self.momentum),
+                format!("must be in [0, 1), got {:?}", self.momentum),
             ));
         }
         Ok(())
@@ -222,6 +232,9 @@ pub fn check_dims(action_dim: usize, horizon: usize) -> CoreResult<()> {
     if horizon < 1 {
         return Err(CoreError::value("horizon", "must be >= 1, got 0"));
     }
+    if horizon > MAX_HORIZON {
+        return Err(CoreError::value("horizon", format!("must be <= {MAX_HORIZON}, got {horizon}")));
+    }
     if horizon.checked_mul(action_dim).is_none_or(|v| v > MAX_ACTION_VALUES) {
         return Err(CoreError::value(
             "horizon",
@@ -241,7 +254,18 @@ fn check_bound_vec(arg: &'static str, v: &[f64], action_dim: usize) -> CoreResul
     if let Some(x) = v.iter().find(|x| x.is_nan() || x.abs() > MAX_MAGNITUDE) {
         return Err(CoreError::value(
             arg,
-            format!("must be finite with magnitude <= {MAX_MAGNITUDE:e}, got {x}"),
+            format!("must be finite with magnitude <= {MAX_MAGNITUDE:e} (the float32 range), got {x:?}"),
+        ));
+    }
+    Ok(())
+}
+
+/// `iterations` (of the config or one `plan`) in `[1, MAX_ITERATIONS]`.
+pub fn check_iterations(iterations: usize) -> CoreResult<()> {
+    if !(1..=MAX_ITERATIONS).contains(&iterations) {
+        return Err(CoreError::value(
+            "iterations",
+            format!("must be in [1, {MAX_ITERATIONS}], got {iterations}"),
         ));
     }
     Ok(())
@@ -250,6 +274,9 @@ fn check_bound_vec(arg: &'static str, v: &[f64], action_dim: usize) -> CoreResul
 fn check_counts(samples: usize, elites: usize) -> CoreResult<()> {
     if samples < 1 {
         return Err(CoreError::value("samples", "must be >= 1, got 0"));
+    }
+    if samples > MAX_SAMPLES {
+        return Err(CoreError::value("samples", format!("must be <= {MAX_SAMPLES}, got {samples}")));
     }
     if elites < 1 {
         return Err(CoreError::value("elites", "must be >= 1, got 0"));
@@ -283,12 +310,11 @@ fn check_population_size(samples: usize, values_per_sample: usize) -> CoreResult
 /// power, so the noise is white whatever β: correlation needs a longer horizon.)
 #[derive(Debug, Clone)]
 struct ColouredNoise {
-    n: usize,
-    /// Per frequency `k`: amplitude `c_k`.
-    amplitude: Vec<f64>,
-    /// `cos(2πkt/n)` and `sin(2πkt/n)`, `[k][t]` flattened.
-    cos: Vec<f64>,
-    sin: Vec<f64>,
+    /// Number of frequencies, `n/2 + 1`.
+    freqs: usize,
+    /// The transposed synthesis matrix `n × 2F`: column `2k` is `c_k cos(2πkt/n)`, column
+    /// `2k+1` is `c_k sin(2πkt/n)` over `t` (`c_k` the amplitude of frequency `k`).
+    basis_t: DMatrix<f64>,
 }
 
 impl ColouredNoise {
@@ -304,32 +330,26 @@ impl ColouredNoise {
             .collect();
         let total: f64 = power.iter().sum();
         power.iter_mut().for_each(|p| *p /= total);
-        let mut cos = vec![0.0; freqs * n];
-        let mut sin = vec![0.0; freqs * n];
-        for k in 0..freqs {
-            for t in 0..n {
-                let phase = 2.0 * std::f64::consts::PI * (k * t) as f64 / n as f64;
-                cos[k * n + t] = phase.cos();
-                sin[k * n + t] = phase.sin();
-            }
-        }
-        ColouredNoise { n, amplitude: power.iter().map(|p| p.sqrt()).collect(), cos, sin }
+        let basis_t = DMatrix::from_fn(n, 2 * freqs, |t, col| {
+            let k = col / 2;
+            let phase = 2.0 * std::f64::consts::PI * (k * t) as f64 / n as f64;
+            power[k].sqrt() * if col % 2 == 0 { phase.cos() } else { phase.sin() }
+        });
+        ColouredNoise { freqs, basis_t }
     }
 
-    /// Writes one sequence of length `n` into `out[t * stride]`.
-    fn sample(&self, rng: &mut StdRng, out: &mut [f64], stride: usize) {
-        for t in 0..self.n {
-            out[t * stride] = 0.0;
-        }
-        for (k, c) in self.amplitude.iter().enumerate() {
-            let a: f64 = rng.sample(StandardNormal);
-            // DC and Nyquist have no sine part (sin is identically zero there anyway);
-            // drawing it regardless keeps the stream layout independent of n's parity.
-            let b: f64 = rng.sample(StandardNormal);
-            for t in 0..self.n {
-                out[t * stride] += c * (a * self.cos[k * self.n + t] + b * self.sin[k * self.n + t]);
-            }
-        }
+    /// `rows` sequences of length `n`, concatenated (`rows·n` values): per sequence, the
+    /// Fourier coefficients `(a_k, b_k)` for k = 0.. are drawn in that order, then all are
+    /// synthesised by one gemm.
+    fn sample_rows(&self, rng: &mut StdRng, rows: usize) -> Vec<f64> {
+        let f2 = 2 * self.freqs;
+        // DC and Nyquist have no sine part (their basis columns are zero); drawing b_k
+        // regardless keeps the stream layout independent of n's parity.
+        let drawn: Vec<f64> = (0..rows * f2).map(|_| rng.sample(StandardNormal)).collect();
+        // Column r of the `2F × rows` coefficient matrix is sequence r's draw, so the
+        // column-major product `n × rows` holds the sequences one after another.
+        let sequences = &self.basis_t * DMatrix::from_column_slice(f2, rows, &drawn);
+        sequences.as_slice().to_vec()
     }
 }
 
@@ -341,6 +361,9 @@ enum Spread {
     Full { cov: DMatrix<f64>, chol: DMatrix<f64>, chol_is_exact: bool },
     Diag { std: DVector<f64> },
 }
+
+/// Rows sampled per block in `ask`.
+const ASK_BLOCK_ROWS: usize = 256;
 
 /// Samples drawn by the last `ask`, waiting for their scores.
 #[derive(Debug, Clone)]
@@ -570,16 +593,18 @@ impl CemPlanner {
     pub fn ask(&mut self, samples: Option<usize>, elites: Option<usize>) -> CoreResult<Vec<f32>> {
         let (m, k) = self.population(samples, elites)?;
         let d = self.dim;
-        let mut rows = vec![0.0f64; m * d];
+        let mut rows = try_filled(m * d, 0.0f64, "samples")?;
         let reused = (self.kept.len() / d).min(m);
         rows[..reused * d].copy_from_slice(&self.kept[..reused * d]);
-        let mut z = vec![0.0f64; d];
-        for row in rows[reused * d..].chunks_mut(d) {
-            self.standard_noise(&mut z);
-            self.transform(&z, row);
-            for (i, x) in row.iter_mut().enumerate() {
-                // Rounded to f32 so that the refit sees exactly the values the caller scored.
-                *x = x.clamp(self.low32[i], self.high32[i]) as f32 as f64;
+        // Blocks of rows keep the noise buffer small and the products gemm-sized.
+        for block in rows[reused * d..].chunks_mut(ASK_BLOCK_ROWS * d) {
+            let z = self.standard_noise(block.len() / d);
+            self.transform(&z, block);
+            for row in block.chunks_mut(d) {
+                for (i, x) in row.iter_mut().enumerate() {
+                    // Rounded to f32 so that the refit sees exactly the values the caller scored.
+                    *x = x.clamp(self.low32[i], self.high32[i]) as f32 as f64;
+                }
             }
         }
         let actions = self.expand_rows(&rows, m);
@@ -587,33 +612,51 @@ impl CemPlanner {
         Ok(actions)
     }
 
-    /// `z ~ N(0, I)` over the search dimensions, coloured along the horizon if configured.
-    fn standard_noise(&mut self, z: &mut [f64]) {
+    /// `rows` draws of `z ~ N(0, I)` over the search dimensions (`rows × D`, row-major),
+    /// coloured along the horizon if configured. The stream is consumed row by row: all of
+    /// one row's normals (per action, its Fourier coefficients) before the next row's.
+    fn standard_noise(&mut self, rows: usize) -> Vec<f64> {
+        let d = self.dim;
         match &self.noise {
             Some(noise) => {
-                for a in 0..self.cfg.action_dim {
-                    noise.sample(&mut self.rng, &mut z[a..], self.cfg.action_dim);
+                // Coloured noise is untied: D = H·A, z[r][t·A + a] = sequence (r, a) at t.
+                let (h, a_n) = (self.cfg.horizon, self.cfg.action_dim);
+                let sequences = noise.sample_rows(&mut self.rng, rows * a_n);
+                let mut z = vec![0.0; rows * d];
+                for (ra, seq) in sequences.chunks_exact(h).enumerate() {
+                    let (r, a) = (ra / a_n, ra % a_n);
+                    for (t, v) in seq.iter().enumerate() {
+                        z[r * d + t * a_n + a] = *v;
+                    }
                 }
+                z
             }
-            None => z.iter_mut().for_each(|v| *v = self.rng.sample(StandardNormal)),
+            None => (0..rows * d).map(|_| self.rng.sample(StandardNormal)).collect(),
         }
     }
 
-    /// `out = mean + L z` (full) or `mean + std ∘ z` (diagonal).
+    /// `out = mean + L z` (full) or `mean + std ∘ z` (diagonal), row by row (`z`, `out`:
+    /// `rows × D`, row-major).
     fn transform(&self, z: &[f64], out: &mut [f64]) {
+        let d = self.dim;
+        for row in out.chunks_mut(d) {
+            row.copy_from_slice(self.mean.as_slice());
+        }
         match &self.spread {
             Spread::Diag { std } => {
-                for i in 0..self.dim {
-                    out[i] = self.mean[i] + std[i] * z[i];
+                for (row, zr) in out.chunks_mut(d).zip(z.chunks(d)) {
+                    for i in 0..d {
+                        row[i] += std[i] * zr[i];
+                    }
                 }
             }
             Spread::Full { chol, .. } => {
-                for i in 0..self.dim {
-                    let mut acc = self.mean[i];
-                    for j in 0..=i {
-                        acc += chol[(i, j)] * z[j];
-                    }
-                    out[i] = acc;
+                // out += z · Lᵀ as one gemm: (z · Lᵀ)ᵀ = L · zᵀ, and the row-major `rows × D`
+                // buffers read column-major are exactly the `D × rows` transposes.
+                let rows = out.len() / d;
+                let spread = chol * DMatrix::from_column_slice(d, rows, z);
+                for (x, v) in out.iter_mut().zip(spread.as_slice()) {
+                    *x += v;
                 }
             }
         }
@@ -672,12 +715,14 @@ impl CemPlanner {
                 }
             }
             Spread::Full { cov, chol, chol_is_exact } => {
-                // Lower triangle summed once and mirrored, so the matrix is exactly symmetric.
                 let devs: Vec<f64> =
                     elite_rows.iter().flat_map(|r| (0..d).map(|i| r[i] - fit_mean[i])).collect();
+                let devs = DMatrix::from_row_slice(k, d, &devs);
+                let scatter = devs.transpose() * &devs;
+                // The lower triangle is used and mirrored, so the matrix is exactly symmetric.
                 for i in 0..d {
                     for j in 0..=i {
-                        let fit = devs.chunks(d).map(|e| e[i] * e[j]).sum::<f64>() / k as f64;
+                        let fit = scatter[(i, j)] / k as f64;
                         let v = alpha * cov[(i, j)] + (1.0 - alpha) * fit;
                         cov[(i, j)] = v;
                         cov[(j, i)] = v;
@@ -921,15 +966,75 @@ mod tests {
             let noise = ColouredNoise::new(n, beta);
             let (mut var, mut lag1) = (0.0, 0.0);
             let trials = 4000;
-            let mut y = vec![0.0; n];
-            for _ in 0..trials {
-                noise.sample(&mut rng, &mut y, 1);
+            for y in noise.sample_rows(&mut rng, trials).chunks(n) {
                 var += y.iter().map(|v| v * v).sum::<f64>() / n as f64;
                 lag1 += y.windows(2).map(|w| w[0] * w[1]).sum::<f64>() / (n - 1) as f64;
             }
             let (var, rho) = (var / trials as f64, lag1 / var);
             assert!((var - 1.0).abs() < 0.05, "beta {beta}: var {var}");
             assert!(rho > lo && rho < hi, "beta {beta}: lag-1 correlation {rho}");
+        }
+    }
+
+    /// The naive per-sample `mean + L z` with the planner's own random stream.
+    fn naive_full_samples(p: &CemPlanner, m: usize) -> Vec<f64> {
+        let mut rng = p.rng.clone();
+        let Spread::Full { chol, .. } = &p.spread else { panic!("full covariance expected") };
+        let d = p.dim;
+        let mut out = Vec::new();
+        for _ in 0..m {
+            let z: Vec<f64> = (0..d).map(|_| rng.sample(StandardNormal)).collect();
+            for i in 0..d {
+                let x = p.mean[i] + (0..=i).map(|j| chol[(i, j)] * z[j]).sum::<f64>();
+                out.push(x.clamp(p.low32[i], p.high32[i]) as f32 as f64);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn full_covariance_samples_are_mean_plus_cholesky_times_noise() {
+        // D = 8 and 300 rows: the blocked gemm path (several blocks, sizes above nalgebra's
+        // small-matrix cut-off) against the textbook loop.
+        let mut c = CemConfig::new(2, 4, vec![-3.0, -2.0], vec![3.0, 2.5]);
+        c.tie_actions = false;
+        let mut p = CemPlanner::new(c).unwrap();
+        let first = p.ask(Some(60), Some(20)).unwrap();
+        let scores: Vec<f64> = first.chunks(8).map(|s| -s.iter().map(|v| (*v as f64 - 0.4).powi(2)).sum::<f64>()).collect();
+        p.tell(&scores, None).unwrap();
+        assert!(!p.cholesky_was_regularised());
+        let want = naive_full_samples(&p, 300);
+        p.ask(Some(300), Some(20)).unwrap();
+        for (g, w) in p.pending_samples().unwrap().iter().zip(&want) {
+            assert!((g - w).abs() <= 1e-6 * (1.0 + w.abs()), "{g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn coloured_samples_are_the_inverse_dft_of_the_drawn_coefficients() {
+        let (h, a_n) = (6usize, 2usize);
+        let mut c = CemConfig::new(a_n, h, vec![-1e3; a_n], vec![1e3; a_n]);
+        c.tie_actions = false;
+        c.covariance = CovarianceKind::Diag;
+        c.noise_beta = 1.5;
+        c.init_std = Some(vec![0.5; a_n]); // no sample reaches the bounds
+        let mut p = CemPlanner::new(c).unwrap();
+        let mut rng = p.rng.clone();
+        let m = 7;
+        p.ask(Some(m), Some(1)).unwrap();
+        let got = p.pending_samples().unwrap().to_vec();
+        let noise = p.noise.clone().unwrap();
+        let Spread::Diag { std } = &p.spread else { panic!() };
+        for r in 0..m {
+            for a in 0..a_n {
+                let coef: Vec<f64> = (0..2 * noise.freqs).map(|_| rng.sample(StandardNormal)).collect();
+                for t in 0..h {
+                    let z: f64 = (0..2 * noise.freqs).map(|q| coef[q] * noise.basis_t[(t, q)]).sum();
+                    let i = t * a_n + a;
+                    let want = (p.mean[i] + std[i] * z) as f32 as f64;
+                    assert!((got[r * h * a_n + i] - want).abs() < 1e-9, "row {r} step {t} action {a}");
+                }
+            }
         }
     }
 

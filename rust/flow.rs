@@ -19,8 +19,17 @@
 //! Only values inside the support windows are read. They are checked for NaN/inf as they
 //! are read; values the operator never reads cannot influence any result and are not
 //! scanned (that scan would cost more than the whole computation at planner sizes).
-use crate::error::{CoreError, CoreResult};
+//!
+//! Sizes are checked before anything is allocated, with checked arithmetic: a horizon above
+//! `MAX_STEPS` or a result whose size overflows is a `CoreError::InvalidValue`, and the
+//! result and scratch buffers are allocated fallibly (`CoreError::OutOfMemory`), so no
+//! shape can abort the process or loop over a huge horizon with nothing to compute.
+use crate::error::{try_filled, CoreError, CoreResult};
 use rayon::prelude::*;
+
+/// Longest horizon (steps H) a flow may have: far above any model's prediction horizon, and
+/// it bounds the per-step work and weights that are sized by H.
+pub const MAX_STEPS: usize = 4096;
 
 /// Samples processed together (one SIMD register of f32 with AVX2).
 pub const LANES: usize = 8;
@@ -29,7 +38,7 @@ pub type Lanes = [f32; LANES];
 const ZERO: Lanes = [0.0; LANES];
 
 /// Half-open rectangle `[y0, y1) × [x0, x1)` of image positions.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Window {
     pub y0: usize,
     pub y1: usize,
@@ -54,9 +63,9 @@ impl Window {
     pub fn dilate(&self, r: usize, height: usize, width: usize) -> Window {
         Window {
             y0: self.y0.saturating_sub(r),
-            y1: (self.y1 + r).min(height),
+            y1: self.y1.saturating_add(r).min(height),
             x0: self.x0.saturating_sub(r),
-            x1: (self.x1 + r).min(width),
+            x1: self.x1.saturating_add(r).min(width),
         }
     }
     /// Index of `(y, x)` in a buffer laid out row-major over this window.
@@ -275,6 +284,9 @@ impl Geometry {
         if steps == 0 {
             return Err(CoreError::value(arg, "horizon H must be at least 1"));
         }
+        if steps > MAX_STEPS {
+            return Err(CoreError::value(arg, format!("horizon H = {steps} exceeds the limit {MAX_STEPS}")));
+        }
         if height == 0 || width == 0 {
             return Err(CoreError::value(image_arg, format!("image size must be positive, got {height}x{width}")));
         }
@@ -284,15 +296,21 @@ impl Geometry {
         self.k / 2
     }
     /// Scratch for windows of at most `area` positions.
-    fn scratch(&self, area: usize, taps: usize, row: usize, acc: usize) -> Scratch {
-        Scratch {
-            cur: vec![ZERO; area],
-            nxt: vec![ZERO; area],
-            taps: vec![ZERO; taps],
-            row: vec![ZERO; row],
-            acc: vec![ZERO; acc],
+    fn scratch(&self, area: usize, taps: usize, row: usize, acc: usize) -> CoreResult<Scratch> {
+        let what = "scratch";
+        Ok(Scratch {
+            cur: try_filled(area, ZERO, what)?,
+            nxt: try_filled(area, ZERO, what)?,
+            taps: try_filled(taps, ZERO, what)?,
+            row: try_filled(row, ZERO, what)?,
+            acc: try_filled(acc, ZERO, what)?,
             prefetch: PrefetchQueue::default(),
-        }
+        })
+    }
+    /// Support window of `p` after the last step (windows only grow, so it bounds them all).
+    pub fn final_window(&self, p: Point) -> Window {
+        // Dilating by r then clipping, t times, equals dilating by r·t once then clipping.
+        p.start_window().dilate(self.radius().saturating_mul(self.steps), self.height, self.width)
     }
 }
 
@@ -406,7 +424,7 @@ pub trait FlowOperator: Sync {
     /// Size of the per-position arrays (masks or flows), which decide whether to prefetch.
     fn data_bytes(&self) -> usize;
     /// Scratch for support windows of at most `max_area` positions.
-    fn new_scratch(&self, max_area: usize) -> Scratch;
+    fn new_scratch(&self, max_area: usize) -> CoreResult<Scratch>;
     /// Queues the cache lines step `t` will read for these samples over `win_out`.
     fn queue_step_lines(&self, first: usize, lanes: usize, t: usize, win_out: Window, queue: &mut PrefetchQueue);
     /// The step itself; `FMA`: the caller is compiled for AVX2 + FMA.
@@ -441,7 +459,10 @@ pub struct CdnaFlow<'a> {
 }
 
 fn check_len(arg: &'static str, data: &[f32], shape: &[usize]) -> CoreResult<()> {
-    let expected: usize = shape.iter().product();
+    let expected = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .ok_or_else(|| CoreError::value(arg, format!("shape {shape:?} has more values than fit in memory")))?;
     if data.len() != expected {
         return Err(CoreError::value(
             arg,
@@ -539,8 +560,9 @@ impl FlowOperator for CdnaFlow<'_> {
         std::mem::size_of_val(self.masks)
     }
 
-    fn new_scratch(&self, max_area: usize) -> Scratch {
+    fn new_scratch(&self, max_area: usize) -> CoreResult<Scratch> {
         let c = self.channels;
+        // No overflow: tasks exist only for M >= 1, and then the masks hold (C+1)·h·w values.
         self.geo.scratch(max_area, c * self.geo.k * self.geo.k, (c + 1) * max_area, c)
     }
 
@@ -713,7 +735,7 @@ impl FlowOperator for DenseFlow<'_> {
         std::mem::size_of_val(self.flows)
     }
 
-    fn new_scratch(&self, max_area: usize) -> Scratch {
+    fn new_scratch(&self, max_area: usize) -> CoreResult<Scratch> {
         self.geo.scratch(max_area, self.geo.k * self.geo.k, 0, 0)
     }
 
@@ -837,64 +859,95 @@ pub fn propagate_task<Op: FlowOperator>(
 pub fn map_tasks<Op, R, F>(op: &Op, pixels: &[Point], work: F) -> CoreResult<Vec<R>>
 where
     Op: FlowOperator,
-    R: Send,
+    R: Send + Clone + Default,
     F: Fn(Task, &mut Scratch) -> CoreResult<R> + Sync,
 {
     let geo = op.geometry();
     let m = geo.samples;
     let n_pixels = pixels.len();
-    // Windows only grow, so the last step's window of the widest pixel bounds them all.
-    let max_area = pixels
-        .iter()
-        .map(|p| (0..geo.steps).fold(p.start_window(), |w, _| w.dilate(geo.radius(), geo.height, geo.width)).area())
-        .max()
-        .unwrap_or(0);
-    let n_tasks = m.div_ceil(LANES) * n_pixels;
+    let n_tasks = m
+        .div_ceil(LANES)
+        .checked_mul(n_pixels)
+        .ok_or_else(|| CoreError::value("pixels", format!("{m} samples x {n_pixels} pixels overflow")))?;
+    if n_tasks == 0 {
+        return Ok(Vec::new());
+    }
+    let max_area = pixels.iter().map(|&p| geo.final_window(p).area()).max().unwrap_or(0);
+    let mut results = try_filled(n_tasks, R::default(), "results")?;
     let lanegroup = |id: usize| {
         let first = (id / n_pixels) * LANES;
         Lanegroup { first, lanes: LANES.min(m - first), start: pixels[id % n_pixels] }
     };
     crate::threads::install(|| {
-        (0..n_tasks)
-            .into_par_iter()
-            .map_init(
-                || op.new_scratch(max_area),
-                |scratch, id| {
-                    // rayon hands each worker contiguous id ranges, so id + 1 is usually next.
-                    let next = (id + 1 < n_tasks).then(|| lanegroup(id + 1));
-                    let task = Task { group: id / n_pixels, pixel: id % n_pixels, this: lanegroup(id), next };
-                    work(task, scratch)
-                },
+        results.par_iter_mut().enumerate().try_for_each_init(
+            || op.new_scratch(max_area),
+            |scratch, (id, slot)| {
+                let scratch = scratch.as_mut().map_err(|e| e.clone())?;
+                // rayon hands each worker contiguous id ranges, so id + 1 is usually next.
+                let next = (id + 1 < n_tasks).then(|| lanegroup(id + 1));
+                let task = Task { group: id / n_pixels, pixel: id % n_pixels, this: lanegroup(id), next };
+                *slot = work(task, scratch)?;
+                Ok(())
+            },
+        )
+    })??;
+    Ok(results)
+}
+
+/// Number of values of the `[M, P, h, w]` result of `propagate`. Like numpy, the shape must
+/// be addressable even when it is empty: the product of its nonzero dimensions, in float32
+/// bytes, fits in `isize` (numpy refuses to build such an array and its strides overflow).
+pub fn result_len(geo: Geometry, n_pixels: usize) -> CoreResult<usize> {
+    let Geometry { samples, height, width, .. } = geo;
+    let dims = [samples, n_pixels, height, width];
+    dims.iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d.max(1)))
+        .filter(|&n| n <= isize::MAX as usize / std::mem::size_of::<f32>())
+        .map(|_| dims.iter().product())
+        .ok_or_else(|| {
+            CoreError::value(
+                "pixels",
+                format!("the result [M, P, h, w] = [{samples}, {n_pixels}, {height}, {width}] has more values than fit in memory"),
             )
-            .collect()
-    })
+        })
 }
 
 /// Distributions after the last step: float32 `[M, P, h, w]`, row-major.
 pub fn propagate<Op: FlowOperator>(op: &Op, pixels: &[Point]) -> CoreResult<Vec<f32>> {
+    let geo = op.geometry();
+    let Geometry { height: h, width: w, .. } = geo;
     let n_pixels = pixels.len();
-    let finals = map_tasks(op, pixels, |task, scratch| {
-        let win = propagate_task(op, task, scratch, &mut |_, _, _| {})?;
-        Ok((win, scratch.cur[..win.area()].to_vec()))
-    })?;
-    let Geometry { samples, height: h, width: w, .. } = op.geometry();
-    let mut out = vec![0.0f32; samples * n_pixels * h * w];
+    // Allocated first: a result too large fails here, before any work.
+    let mut out = try_filled(result_len(geo, n_pixels)?, 0.0f32, "result")?;
     if out.is_empty() {
         return Ok(out);
     }
+    // Per task: the final window and its values lane-major (`lanes × area`), only the
+    // lanes in use, so these buffers together are never larger than the result.
+    let finals = map_tasks(op, pixels, |task, scratch| {
+        let win = propagate_task(op, task, scratch, &mut |_, _, _| {})?;
+        let lanes = task.this.lanes;
+        let mut values = try_filled(lanes * win.area(), 0.0f32, "result")?;
+        for (i, v) in scratch.cur[..win.area()].iter().enumerate() {
+            for l in 0..lanes {
+                values[l * win.area() + i] = v[l];
+            }
+        }
+        Ok((win, values))
+    })?;
     crate::threads::install(|| {
         out.par_chunks_mut(n_pixels * h * w).enumerate().for_each(|(m, sample_maps)| {
             let (group, lane) = (m / LANES, m % LANES);
             for (p, map) in sample_maps.chunks_exact_mut(h * w).enumerate() {
                 let (win, values) = &finals[group * n_pixels + p];
+                let lane_values = &values[lane * win.area()..(lane + 1) * win.area()];
                 for y in win.y0..win.y1 {
-                    for x in win.x0..win.x1 {
-                        map[y * w + x] = values[win.index(y, x)][lane];
-                    }
+                    let src = &lane_values[win.index(y, win.x0)..][..win.width()];
+                    map[y * w + win.x0..y * w + win.x1].copy_from_slice(src);
                 }
             }
         })
-    });
+    })?;
     Ok(out)
 }
 
@@ -1110,6 +1163,18 @@ pub(crate) mod tests {
         let err = propagate(&op, &[Point { row: 2.0, col: 2.0 }]).unwrap_err();
         assert!(matches!(err, CoreError::InvalidValue { arg: "masks", .. }));
         assert!(parse_points(&[0.0, 5.0], 5, 5, "pixels").is_err());
+        // Sizes: checked before any allocation or loop over H.
+        let err = CdnaFlow::new(&[], &[0, MAX_STEPS + 1, 1, 1, 1], &[], &[0, MAX_STEPS + 1, 2, 4, 4]).unwrap_err();
+        assert!(matches!(err, CoreError::InvalidValue { arg: "kernels", .. }));
+        let err = DenseFlow::new(&[], &[0, 1 << 40, 4, 4, 1, 1]).unwrap_err();
+        assert!(matches!(err, CoreError::InvalidValue { arg: "flows", .. }));
+        let err = DenseFlow::new(&[], &[0, usize::MAX, usize::MAX, 4, 1, 1]).unwrap_err();
+        assert!(matches!(err, CoreError::InvalidValue { arg: "flows", .. }));
+        let op = CdnaFlow::new(&[], &[0, 1, 1, 1, 1], &[], &[0, 1, 2, 1 << 29, 1 << 30]).unwrap();
+        let px = Point { row: 1.0, col: 1.0 };
+        assert_eq!(propagate(&op, &[px]).unwrap().len(), 0);
+        let err = propagate(&op, &[px; 8]).unwrap_err();
+        assert!(matches!(err, CoreError::InvalidValue { arg: "pixels", .. }));
         assert!(parse_points(&[f64::NAN, 1.0], 5, 5, "pixels").is_err());
         assert!(parse_points(&[4.0, 4.0, 0.5, 0.0], 5, 5, "pixels").is_ok());
     }

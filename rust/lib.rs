@@ -1,39 +1,21 @@
-//! Python bindings for the vfmpc planner core (`vfmpc._core`).
+//! The vfmpc planner core: flow propagation and scoring (`flow`, `score`) and the CEM
+//! planner (`cem`), pure Rust with no pyo3 types, so `cargo test` and `cargo bench` run them
+//! with no Python at all.
 //!
-//! Only argument conversion and validation, GIL release and error mapping live in the
-//! `py_*` modules; the kernels (`flow`, `score`, `cem`) are pure Rust with no pyo3 types,
-//! so `cargo test` and `cargo bench` exercise them directly.
-use pyo3::prelude::*;
-
+//! With the `python` feature (on in the wheel: pyproject's `[tool.maturin] features`) the
+//! `py_*` modules add the extension module `vfmpc._core`: argument conversion and
+//! validation, GIL release and error mapping only.
 pub mod cem;
 pub mod error;
 pub mod flow;
 pub mod score;
 pub mod threads;
 
+#[cfg(feature = "python")]
 mod py_cem;
+#[cfg(feature = "python")]
 mod py_common;
+#[cfg(feature = "python")]
 mod py_flow;
-
-#[pyfunction]
-#[pyo3(signature = (n=0))]
-/// Resize the worker pool used by every kernel (0: `VFMPC_THREADS` or all cores).
-fn set_num_threads(n: usize) {
-    threads::set_num_threads(n)
-}
-
-#[pyfunction]
-/// Number of worker threads the kernels run on.
-fn num_threads() -> usize {
-    threads::num_threads()
-}
-
-#[pymodule]
-fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-    m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
-    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
-    py_flow::register(m)?;
-    py_cem::register(m)?;
-    Ok(())
-}
+#[cfg(feature = "python")]
+mod py_module;

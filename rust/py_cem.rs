@@ -1,51 +1,24 @@
 //! Python binding of the CEM planner (`vfmpc.CEMPlanner`): argument conversion with errors
 //! that name the argument, GIL release around the Rust work, and `plan`, the loop that calls
 //! a Python objective between rounds.
-use crate::cem::{check_dims, CemConfig, CemPlanner, CovarianceKind};
+//!
+//! One planner may be shared by several Python threads. Its state sits behind a mutex, so
+//! every call is atomic and calls are serialized; `plan` holds the mutex for all its rounds.
+//! A thread that finds the mutex taken waits with the GIL released (the holder may need the
+//! GIL to finish: `plan` calls its objective with it). The one call that could never get
+//! the mutex, one made by `plan`'s own objective on the same thread, is refused with a
+//! `RuntimeError` instead of deadlocking. The configuration never changes after
+//! construction, so its getters read it without the mutex.
+use crate::cem::{check_dims, check_iterations, CemConfig, CemPlanner, CovarianceKind};
 use crate::error::CoreError;
-use crate::py_common::{f64_values, run_detached, to_pyerr};
+use crate::py_common::{f64_values, run_detached, to_pyerr, Float, Int};
 use numpy::ndarray::{Array2, Array3};
 use numpy::{IntoPyArray, PyArray2, PyArray3, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyInt, PyTuple};
-
-/// Extracts a number; Python ints out of `T`'s range saturate to `pos`/`neg`, so that huge
-/// values reach the range checks (whose messages name the argument) instead of raising
-/// OverflowError. Anything else is a TypeError.
-fn extract_saturating<'py, T>(obj: Borrowed<'_, 'py, PyAny>, pos: T, neg: T, what: &str) -> PyResult<T>
-where
-    T: for<'a> FromPyObject<'a, 'py>,
-{
-    match obj.extract::<T>() {
-        Ok(v) => Ok(v),
-        Err(_) if obj.is_instance_of::<PyInt>() => Ok(if obj.gt(0)? { pos } else { neg }),
-        Err(_) => Err(PyTypeError::new_err(format!("expected {what}, got {}", obj.get_type().name()?))),
-    }
-}
-
-/// A Python int, saturated to the i64 range.
-#[derive(Clone, Copy)]
-struct Int(i64);
-
-impl<'a, 'py> FromPyObject<'a, 'py> for Int {
-    type Error = PyErr;
-    fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
-        extract_saturating(obj, i64::MAX, i64::MIN, "an int").map(Int)
-    }
-}
-
-/// A Python real number; ints too large for a float become ±inf (then fail the finiteness
-/// checks).
-#[derive(Clone, Copy)]
-struct Float(f64);
-
-impl<'a, 'py> FromPyObject<'a, 'py> for Float {
-    type Error = PyErr;
-    fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
-        extract_saturating(obj, f64::INFINITY, f64::NEG_INFINITY, "a real number").map(Float)
-    }
-}
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Mutex, MutexGuard, TryLockError};
 
 /// `seed`: an int in [0, 2**64), or None for a seed from the operating system.
 #[derive(Clone, Copy)]
@@ -71,8 +44,14 @@ impl<'a, 'py> FromPyObject<'a, 'py> for Seed {
     }
 }
 
+/// A count >= 0 (the range checks that follow name the limits).
 fn count(v: Int, arg: &'static str) -> PyResult<usize> {
-    usize::try_from(v.0).map_err(|_| to_pyerr(CoreError::value(arg, format!("must be >= 1, got {}", v.0))))
+    match usize::try_from(v.0) {
+        Ok(n) if v.0 < i64::MAX => Ok(n),
+        // Beyond every limit (all are far below 2**63).
+        Ok(_) => Err(to_pyerr(CoreError::value(arg, format!("too large: got {v}")))),
+        Err(_) => Err(to_pyerr(CoreError::value(arg, format!("must be >= 1, got {v}")))),
+    }
 }
 
 fn opt_count(v: Option<Int>, arg: &'static str) -> PyResult<Option<usize>> {
@@ -112,37 +91,79 @@ fn scores_arg(obj: &Bound<'_, PyAny>, arg: &'static str) -> PyResult<Vec<f64>> {
     Ok(values)
 }
 
-/// Cross-entropy-method planner over action sequences (see the class stub in
-/// `vfmpc/_core.pyi` for the full documentation).
-#[pyclass(name = "CEMPlanner", module = "vfmpc._core")]
-pub struct PyCemPlanner {
-    inner: CemPlanner,
+/// A number unique to the calling OS thread (never 0), for `PyCemPlanner::planning`.
+fn thread_token() -> u64 {
+    static NEXT: AtomicU64 = AtomicU64::new(1);
+    thread_local! {
+        static TOKEN: u64 = NEXT.fetch_add(1, Ordering::Relaxed);
+    }
+    TOKEN.with(|t| *t)
 }
 
+/// Clears `PyCemPlanner::planning` when `plan` ends, however it ends.
+struct PlanningFlag<'a>(&'a AtomicU64);
+
+impl Drop for PlanningFlag<'_> {
+    fn drop(&mut self) {
+        self.0.store(0, Ordering::Release);
+    }
+}
+
+/// Cross-entropy-method planner over action sequences (see the class stub in
+/// `vfmpc/_core.pyi` for the full documentation).
+#[pyclass(name = "CEMPlanner", module = "vfmpc._core", frozen)]
+pub struct PyCemPlanner {
+    /// The configuration (a copy of the state's; it never changes).
+    cfg: CemConfig,
+    dim: usize,
+    state: Mutex<CemPlanner>,
+    /// `thread_token()` of the thread running `plan` (which holds `state`), or 0.
+    planning: AtomicU64,
+}
+
+type Guard<'a> = MutexGuard<'a, CemPlanner>;
+
 impl PyCemPlanner {
+    /// The state, for the call `method`; see the module doc for the waiting rules.
+    fn lock(&self, py: Python<'_>, method: &str) -> PyResult<Guard<'_>> {
+        loop {
+            match self.state.try_lock() {
+                Ok(guard) => return Ok(guard),
+                // A panic inside a call (a bug) left the mutex poisoned; the state is still
+                // memory-safe, and every call validates what it reads.
+                Err(TryLockError::Poisoned(poisoned)) => return Ok(poisoned.into_inner()),
+                Err(TryLockError::WouldBlock) => {
+                    if self.planning.load(Ordering::Acquire) == thread_token() {
+                        return Err(PyRuntimeError::new_err(format!(
+                            "CEMPlanner.plan() is running: its objective cannot call {method} on \
+                             the same planner (the round's samples are waiting for their scores); \
+                             use another CEMPlanner inside the objective"
+                        )));
+                    }
+                    // Wait for the holder without the GIL, then race for it again.
+                    py.detach(|| drop(self.state.lock()));
+                }
+            }
+        }
+    }
+
     fn sequence<'py>(&self, py: Python<'py>, flat: Vec<f32>) -> Bound<'py, PyArray2<f32>> {
-        let cfg = self.inner.config();
-        Array2::from_shape_vec((cfg.horizon, cfg.action_dim), flat)
+        Array2::from_shape_vec((self.cfg.horizon, self.cfg.action_dim), flat)
             .expect("a sequence has H·A values")
             .into_pyarray(py)
     }
 
     fn ask_array<'py>(
-        &mut self,
+        &self,
         py: Python<'py>,
+        state: &mut CemPlanner,
         samples: Option<usize>,
         elites: Option<usize>,
     ) -> PyResult<Bound<'py, PyArray3<f32>>> {
-        let inner = &mut self.inner;
-        let flat = run_detached(py, || inner.ask(samples, elites))?;
-        let (h, a) = (self.inner.config().horizon, self.inner.config().action_dim);
+        let flat = run_detached(py, || state.ask(samples, elites))?;
+        let (h, a) = (self.cfg.horizon, self.cfg.action_dim);
         let m = flat.len() / (h * a);
         Ok(Array3::from_shape_vec((m, h, a), flat).expect("ask returns M·H·A values").into_pyarray(py))
-    }
-
-    fn tell_vec(&mut self, py: Python<'_>, scores: Vec<f64>, elites: Option<usize>) -> PyResult<()> {
-        let inner = &mut self.inner;
-        run_detached(py, || inner.tell(&scores, elites))
     }
 }
 
@@ -195,53 +216,65 @@ impl PyCemPlanner {
         cfg.keep_elites = keep_elites.0;
         cfg.population_decay = population_decay.0;
         cfg.momentum = momentum.0;
-        Ok(PyCemPlanner { inner: CemPlanner::new(cfg).map_err(to_pyerr)? })
+        let state = CemPlanner::new(cfg.clone()).map_err(to_pyerr)?;
+        Ok(PyCemPlanner { dim: state.dim(), cfg, state: Mutex::new(state), planning: AtomicU64::new(0) })
     }
 
     /// Draw one round: float32 [M, H, A] clipped to the bounds. `samples`/`elites` override
     /// M/K for this round (population decay still applies to `samples`).
     #[pyo3(signature = (samples=None, elites=None))]
     fn ask<'py>(
-        &mut self,
+        &self,
         py: Python<'py>,
         samples: Option<Int>,
         elites: Option<Int>,
     ) -> PyResult<Bound<'py, PyArray3<f32>>> {
         let samples = opt_count(samples, "samples")?;
         let elites = opt_count(elites, "elites")?;
-        self.ask_array(py, samples, elites)
+        let mut state = self.lock(py, "ask()")?;
+        self.ask_array(py, &mut state, samples, elites)
     }
 
     /// Scores [M] of the last ask (higher is better, NaN ranks last); refits to the top K.
     #[pyo3(signature = (scores, elites=None))]
-    fn tell(&mut self, py: Python<'_>, scores: &Bound<'_, PyAny>, elites: Option<Int>) -> PyResult<()> {
+    fn tell(&self, py: Python<'_>, scores: &Bound<'_, PyAny>, elites: Option<Int>) -> PyResult<()> {
         let elites = opt_count(elites, "elites")?;
+        // Converted before locking: converting may run Python code (`__array__`).
         let scores = scores_arg(scores, "scores")?;
-        self.tell_vec(py, scores, elites)
+        let mut state = self.lock(py, "tell()")?;
+        let state = &mut *state;
+        run_detached(py, || state.tell(&scores, elites))
     }
 
     /// `iterations` rounds of ask → objective(actions) → tell; returns (best [H, A], score).
     #[pyo3(signature = (objective, iterations=None, samples=None, elites=None))]
     fn plan<'py>(
-        &mut self,
+        &self,
         py: Python<'py>,
         objective: &Bound<'py, PyAny>,
         iterations: Option<Int>,
         samples: Option<Int>,
         elites: Option<Int>,
     ) -> PyResult<Bound<'py, PyTuple>> {
-        let iterations = match opt_count(iterations, "iterations")? {
-            Some(0) => return Err(to_pyerr(CoreError::value("iterations", "must be >= 1, got 0"))),
-            Some(j) => j,
-            None => self.inner.config().iterations,
+        let iterations = match iterations {
+            Some(j) => {
+                let j = count(j, "iterations")?;
+                check_iterations(j).map_err(to_pyerr)?;
+                j
+            }
+            None => self.cfg.iterations,
         };
         let samples = opt_count(samples, "samples")?;
         let elites = opt_count(elites, "elites")?;
         if !objective.is_callable() {
             return Err(to_pyerr(CoreError::type_("objective", "must be callable")));
         }
+        let mut state = self.lock(py, "plan()")?;
+        self.planning.store(thread_token(), Ordering::Release);
+        // Declared after `state`, so dropped first: the flag is cleared before the unlock.
+        let _planning = PlanningFlag(&self.planning);
         for _ in 0..iterations {
-            let actions = self.ask_array(py, samples, elites)?;
+            let actions = self.ask_array(py, &mut state, samples, elites)?;
             let m = actions.shape()[0];
             let scores = scores_arg(&objective.call1((actions,))?, "objective")?;
             if scores.len() != m {
@@ -250,117 +283,125 @@ impl PyCemPlanner {
                     format!("returned {} scores for {m} action sequences", scores.len()),
                 )));
             }
-            self.tell_vec(py, scores, elites)?;
+            let inner = &mut *state;
+            run_detached(py, || inner.tell(&scores, elites))?;
         }
-        let (best, score) = self.inner.best_or_mean();
+        let (best, score) = state.best_or_mean();
         (self.sequence(py, best), score).into_pyobject(py)
     }
 
     /// (actions float32 [H, A], score) of the best sample since reset/shift, or None.
-    fn best<'py>(&self, py: Python<'py>) -> Option<(Bound<'py, PyArray2<f32>>, f64)> {
-        self.inner.best().map(|(seq, score)| (self.sequence(py, seq), score))
+    fn best<'py>(&self, py: Python<'py>) -> PyResult<Option<(Bound<'py, PyArray2<f32>>, f64)>> {
+        let best = self.lock(py, "best()")?.best();
+        Ok(best.map(|(seq, score)| (self.sequence(py, seq), score)))
     }
 
     /// Warm start for the next MPC step (see the stub for what changes).
-    fn shift(&mut self) {
-        self.inner.shift()
+    fn shift(&self, py: Python<'_>) -> PyResult<()> {
+        self.lock(py, "shift()")?.shift();
+        Ok(())
     }
 
     /// Clear all state; `seed=None` keeps the random stream, an int reseeds it.
     #[pyo3(signature = (seed=Seed(None)))]
-    fn reset(&mut self, seed: Seed) {
-        self.inner.reset(seed.0)
+    fn reset(&self, py: Python<'_>, seed: Seed) -> PyResult<()> {
+        self.lock(py, "reset()")?.reset(seed.0);
+        Ok(())
     }
 
     /// Mean action sequence, float32 [H, A].
     #[getter]
-    fn mean<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f32>> {
-        self.sequence(py, self.inner.mean_actions())
+    fn mean<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let mean = self.lock(py, "mean")?.mean_actions();
+        Ok(self.sequence(py, mean))
     }
 
     /// Marginal std per step and action, float32 [H, A].
     #[getter]
-    fn std<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f32>> {
-        self.sequence(py, self.inner.std_actions())
+    fn std<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let std = self.lock(py, "std")?.std_actions();
+        Ok(self.sequence(py, std))
     }
 
     /// Covariance of the search distribution, float64 [D, D] (D = A tied, H·A untied).
     #[getter]
-    fn covariance<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
-        let d = self.inner.dim();
-        Array2::from_shape_vec((d, d), self.inner.covariance()).expect("D·D values").into_pyarray(py)
+    fn covariance<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let d = self.dim;
+        let cov = self.lock(py, "covariance")?.covariance();
+        Ok(Array2::from_shape_vec((d, d), cov).expect("D·D values").into_pyarray(py))
     }
 
     #[getter]
     fn covariance_kind(&self) -> &'static str {
-        self.inner.config().covariance.name()
+        self.cfg.covariance.name()
     }
 
     #[getter]
     fn dim(&self) -> usize {
-        self.inner.dim()
+        self.dim
     }
 
     #[getter]
     fn action_dim(&self) -> usize {
-        self.inner.config().action_dim
+        self.cfg.action_dim
     }
 
     #[getter]
     fn horizon(&self) -> usize {
-        self.inner.config().horizon
+        self.cfg.horizon
     }
 
     #[getter]
     fn samples(&self) -> usize {
-        self.inner.config().samples
+        self.cfg.samples
     }
 
     #[getter]
     fn elites(&self) -> usize {
-        self.inner.config().elites
+        self.cfg.elites
     }
 
     #[getter]
     fn iterations(&self) -> usize {
-        self.inner.config().iterations
+        self.cfg.iterations
     }
 
     #[getter]
     fn tie_actions(&self) -> bool {
-        self.inner.config().tie_actions
+        self.cfg.tie_actions
     }
 
     #[getter]
     fn low(&self) -> Vec<f64> {
-        self.inner.config().low.clone()
+        self.cfg.low.clone()
     }
 
     #[getter]
     fn high(&self) -> Vec<f64> {
-        self.inner.config().high.clone()
+        self.cfg.high.clone()
     }
 
     /// Rounds told since construction, reset or shift (drives population decay).
     #[getter]
-    fn iteration(&self) -> usize {
-        self.inner.iteration()
+    fn iteration(&self, py: Python<'_>) -> PyResult<usize> {
+        Ok(self.lock(py, "iteration")?.iteration())
     }
 
     /// Number of samples the next default ask() draws (after population decay).
     #[getter]
-    fn population(&self) -> PyResult<usize> {
-        self.inner.population(None, None).map(|(m, _)| m).map_err(to_pyerr)
+    fn population(&self, py: Python<'_>) -> PyResult<usize> {
+        let state = self.lock(py, "population")?;
+        state.population(None, None).map(|(m, _)| m).map_err(to_pyerr)
     }
 
     /// Whether an ask() is waiting for its tell().
     #[getter]
-    fn pending(&self) -> bool {
-        self.inner.has_pending()
+    fn pending(&self, py: Python<'_>) -> PyResult<bool> {
+        Ok(self.lock(py, "pending")?.has_pending())
     }
 
     fn __repr__(&self) -> String {
-        let c = self.inner.config();
+        let c = &self.cfg;
         format!(
             "CEMPlanner(action_dim={}, horizon={}, samples={}, elites={}, iterations={}, \
              tie_actions={}, covariance={:?}, noise_beta={}, keep_elites={}, \

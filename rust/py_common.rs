@@ -1,10 +1,12 @@
 //! Helpers shared by the binding modules: error mapping, argument conversion (numpy
-//! arrays read zero-copy when they already have the right dtype and layout), and running
-//! kernels without the GIL and without letting a panic reach Python.
+//! arrays read zero-copy when they already have the right dtype and layout; numbers that
+//! reach the range checks instead of raising OverflowError), and running kernels without
+//! the GIL and without letting a panic reach Python.
 use crate::error::CoreError;
 use numpy::{PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
+use pyo3::exceptions::{PyMemoryError, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
+use pyo3::types::PyInt;
 use pyo3::PyErr;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
@@ -14,6 +16,55 @@ pub fn to_pyerr(e: CoreError) -> PyErr {
         CoreError::InvalidValue { .. } | CoreError::InvalidState { .. } => {
             PyValueError::new_err(e.to_string())
         }
+        CoreError::OutOfMemory { .. } => PyMemoryError::new_err(e.to_string()),
+        CoreError::Runtime { .. } => PyRuntimeError::new_err(e.to_string()),
+    }
+}
+
+/// Extracts a number; Python ints out of `T`'s range saturate to `pos`/`neg`, so that huge
+/// values reach the range checks (whose messages name the argument) instead of raising
+/// OverflowError. Anything else is a TypeError.
+fn extract_saturating<'py, T>(obj: Borrowed<'_, 'py, PyAny>, pos: T, neg: T, what: &str) -> PyResult<T>
+where
+    T: for<'a> FromPyObject<'a, 'py>,
+{
+    match obj.extract::<T>() {
+        Ok(v) => Ok(v),
+        Err(_) if obj.is_instance_of::<PyInt>() => Ok(if obj.gt(0)? { pos } else { neg }),
+        Err(_) => Err(PyTypeError::new_err(format!("expected {what}, got {}", obj.get_type().name()?))),
+    }
+}
+
+/// A Python int, saturated to the i64 range.
+#[derive(Clone, Copy)]
+pub struct Int(pub i64);
+
+impl std::fmt::Display for Int {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.0 {
+            i64::MAX => write!(f, "an int >= 2**63 - 1"),
+            i64::MIN => write!(f, "an int <= -2**63"),
+            v => write!(f, "{v}"),
+        }
+    }
+}
+
+impl<'a, 'py> FromPyObject<'a, 'py> for Int {
+    type Error = PyErr;
+    fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
+        extract_saturating(obj, i64::MAX, i64::MIN, "an int").map(Int)
+    }
+}
+
+/// A Python real number; ints too large for a float become ±inf (then fail the finiteness
+/// checks).
+#[derive(Clone, Copy)]
+pub struct Float(pub f64);
+
+impl<'a, 'py> FromPyObject<'a, 'py> for Float {
+    type Error = PyErr;
+    fn extract(obj: Borrowed<'a, 'py, PyAny>) -> PyResult<Self> {
+        extract_saturating(obj, f64::INFINITY, f64::NEG_INFINITY, "a real number").map(Float)
     }
 }
 

@@ -1,7 +1,7 @@
 //! Python bindings of flow propagation and scoring: argument conversion and checks, GIL
 //! release around the kernels, error mapping. The work itself is in `flow` and `score`.
 use crate::flow::{self, CdnaFlow, DenseFlow, FlowOperator, Geometry, Point};
-use crate::py_common::{f32_array, point_values, run_detached, to_pyerr, weight_values};
+use crate::py_common::{f32_array, point_values, run_detached, to_pyerr, weight_values, Float};
 use crate::score::{self, Cost, ScoreOptions};
 use numpy::ndarray::Array4;
 use numpy::{IntoPyArray, PyArray1, PyArray4, PyUntypedArrayMethods};
@@ -28,8 +28,8 @@ fn propagate_with<'py, Op: FlowOperator + Send>(
 struct ScoreArgs<'a, 'py> {
     goals: &'a Bound<'py, PyAny>,
     cost: &'a str,
-    eps: f64,
-    goal_sigma: f64,
+    eps: Float,
+    goal_sigma: Float,
     pixel_weights: Option<&'a Bound<'py, PyAny>>,
     step_weights: Option<&'a Bound<'py, PyAny>>,
 }
@@ -45,8 +45,8 @@ fn score_with<'py, Op: FlowOperator + Send>(
     let goals = points(args.goals, "goals", h, w)?;
     let options = ScoreOptions {
         cost: Cost::parse(args.cost).map_err(to_pyerr)?,
-        eps: args.eps,
-        goal_sigma: args.goal_sigma,
+        eps: args.eps.0,
+        goal_sigma: args.goal_sigma.0,
         pixel_weights: weight_values(args.pixel_weights, "pixel_weights")?,
         step_weights: weight_values(args.step_weights, "step_weights")?,
     };
@@ -85,7 +85,7 @@ fn propagate_dense<'py>(
 
 /// Scores float64 `[M]` (higher is better) of a CDNA flow; no full map is built.
 #[pyfunction]
-#[pyo3(signature = (kernels, masks, pixels, goals, cost="logprob", eps=1e-12, goal_sigma=0.0,
+#[pyo3(signature = (kernels, masks, pixels, goals, cost="logprob", eps=Float(1e-12), goal_sigma=Float(0.0),
                     pixel_weights=None, step_weights=None))]
 #[allow(clippy::too_many_arguments)]
 fn score_cdna<'py>(
@@ -95,8 +95,8 @@ fn score_cdna<'py>(
     pixels: &Bound<'py, PyAny>,
     goals: &Bound<'py, PyAny>,
     cost: &str,
-    eps: f64,
-    goal_sigma: f64,
+    eps: Float,
+    goal_sigma: Float,
     pixel_weights: Option<&Bound<'py, PyAny>>,
     step_weights: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {
@@ -110,7 +110,7 @@ fn score_cdna<'py>(
 
 /// Scores float64 `[M]` (higher is better) of a dense flow; no full map is built.
 #[pyfunction]
-#[pyo3(signature = (flows, pixels, goals, cost="logprob", eps=1e-12, goal_sigma=0.0,
+#[pyo3(signature = (flows, pixels, goals, cost="logprob", eps=Float(1e-12), goal_sigma=Float(0.0),
                     pixel_weights=None, step_weights=None))]
 #[allow(clippy::too_many_arguments)]
 fn score_dense<'py>(
@@ -119,8 +119,8 @@ fn score_dense<'py>(
     pixels: &Bound<'py, PyAny>,
     goals: &Bound<'py, PyAny>,
     cost: &str,
-    eps: f64,
-    goal_sigma: f64,
+    eps: Float,
+    goal_sigma: Float,
     pixel_weights: Option<&Bound<'py, PyAny>>,
     step_weights: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {

@@ -6,7 +6,10 @@
 //!   fractional goal is the bilinear interpolation of the four neighbouring pixels (the
 //!   same weights that split a fractional start pixel).
 //! * `LogProb`, `goal_sigma = σ > 0`: `log(Σ_yx P(y,x)·exp(−‖(y,x)−g‖²/2σ²) + eps)`, which
-//!   stays informative when no probability reaches the goal pixel itself.
+//!   stays informative when no probability reaches the goal pixel itself. The Gaussian
+//!   weight is computed as exactly 1 at distance 0, so a σ so small that `1/2σ²` overflows
+//!   (σ below ~1e-154) still gives a finite score: the limit σ → 0, where only a goal
+//!   exactly on a pixel collects probability (`0·∞` would otherwise make it NaN).
 //! * `Distance` (expected distance, Ebert et al.): `−Σ_yx P(y,x)·‖(y,x)−g‖ / Σ_yx P(y,x)`.
 //!   If no probability mass is left in the image, the distance is the image diagonal (the
 //!   largest possible), so such a sample ranks last instead of producing NaN.
@@ -69,7 +72,7 @@ fn check_weights(arg: &'static str, weights: &[f64], expected: usize, what: &str
         ));
     }
     if let Some(bad) = weights.iter().find(|v| !v.is_finite() || **v < 0.0) {
-        return Err(CoreError::value(arg, format!("weights must be finite and >= 0, got {bad}")));
+        return Err(CoreError::value(arg, format!("weights must be finite and >= 0, got {bad:?}")));
     }
     Ok(())
 }
@@ -77,12 +80,12 @@ fn check_weights(arg: &'static str, weights: &[f64], expected: usize, what: &str
 impl ScoreOptions {
     fn resolve(&self, n_pixels: usize, n_steps: usize) -> CoreResult<Resolved> {
         if !(self.eps.is_finite() && self.eps > 0.0) {
-            return Err(CoreError::value("eps", format!("must be finite and > 0, got {}", self.eps)));
+            return Err(CoreError::value("eps", format!("must be finite and > 0, got {:?}", self.eps)));
         }
         if !(self.goal_sigma.is_finite() && self.goal_sigma >= 0.0) {
             return Err(CoreError::value(
                 "goal_sigma",
-                format!("must be finite and >= 0, got {}", self.goal_sigma),
+                format!("must be finite and >= 0, got {:?}", self.goal_sigma),
             ));
         }
         if self.goal_sigma > 0.0 && self.cost != Cost::LogProb {
@@ -126,7 +129,8 @@ fn step_cost(opts: &Resolved, goal: Point, goal_taps: &[(usize, usize, f64)], wi
         Cost::LogProb => {
             let p_goal = if opts.goal_sigma > 0.0 {
                 let inv = 1.0 / (2.0 * opts.goal_sigma * opts.goal_sigma);
-                weighted_sum(win, values, |y, x| (-dist2(y, x) * inv).exp())
+                let gauss = |d2: f64| if d2 == 0.0 { 1.0 } else { (-d2 * inv).exp() };
+                weighted_sum(win, values, |y, x| gauss(dist2(y, x)))
             } else {
                 let mut p = [0.0f64; LANES];
                 for &(y, x, wt) in goal_taps.iter().filter(|(y, x, _)| win.contains(*y, *x)) {
@@ -258,6 +262,27 @@ mod tests {
         let kk: Vec<f32> = (0..m).flat_map(|s| kernels[s * steps * c * k * k..(s * steps + t) * c * k * k].to_vec()).collect();
         let mm: Vec<f32> = (0..m).flat_map(|s| masks[s * steps * (c + 1) * h * w..(s * steps + t) * (c + 1) * h * w].to_vec()).collect();
         cdna_full_reference(&kk, &mm, [m, t, c, k, h, w], p)
+    }
+
+    #[test]
+    fn tiny_goal_sigma_gives_the_sigma_to_zero_limit() {
+        let (m, steps, c, k, h, w) = (3, 2, 2, 3, 7, 7);
+        let (kernels, masks) = random_cdna(&mut TestRng::new(9), m, steps, c, k, h, w);
+        let op = CdnaFlow::new(&kernels, &[m, steps, c, k, k], &masks, &[m, steps, c + 1, h, w]).unwrap();
+        let px = [Point { row: 3.0, col: 3.0 }];
+        for goal in [Point { row: 4.0, col: 2.0 }, Point { row: 4.5, col: 2.0 }] {
+            let exact = score(&op, &px, &[goal], &ScoreOptions::default()).unwrap();
+            for sigma in [1e-160, 1e-300, f64::MIN_POSITIVE, 5e-324] {
+                let opts = ScoreOptions { goal_sigma: sigma, ..ScoreOptions::default() };
+                let got = score(&op, &px, &[goal], &opts).unwrap();
+                for (g, e) in got.iter().zip(&exact) {
+                    assert!(g.is_finite(), "sigma {sigma}: {g}");
+                    // On a pixel: P(g) itself; between pixels no position is at distance 0.
+                    let want = if goal.col.fract() == 0.0 && goal.row.fract() == 0.0 { *e } else { 1e-12f64.ln() };
+                    assert!((g - want).abs() < 1e-9, "sigma {sigma}: {g} vs {want}");
+                }
+            }
+        }
     }
 
     #[test]

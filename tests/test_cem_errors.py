@@ -51,10 +51,10 @@ GOOD = dict(action_dim=2, horizon=3, low=[-1, -1], high=[1, 1], samples=40, elit
         (dict(noise_beta=-1.0), ValueError, "noise_beta"),
         (dict(noise_beta=1.0), ValueError, "noise_beta"),  # tied actions: no horizon to colour
         (dict(noise_beta=float("nan"), tie_actions=False), ValueError, "noise_beta"),
-        (dict(noise_beta=1.0, tie_actions=False, horizon=10**6, samples=1, elites=1,
+        (dict(noise_beta=1.0, tie_actions=False, horizon=257, samples=1, elites=1,
               covariance="diag"), ValueError,
          "noise_beta"),
-        (dict(horizon=2**22, samples=3, elites=1, covariance="diag"), ValueError, "samples"),
+        (dict(horizon=4096, samples=2049, elites=1, covariance="diag"), ValueError, "samples"),
         (dict(keep_elites=-0.1), ValueError, "keep_elites"),
         (dict(keep_elites=1.5), ValueError, "keep_elites"),
         (dict(population_decay=0.0), ValueError, "population_decay"),

@@ -9,10 +9,15 @@ from numpy.typing import ArrayLike, NDArray
 __version__: str
 
 def set_num_threads(n: int = 0) -> None:
-    """Resize the worker pool used by every kernel (0: ``VFMPC_THREADS`` or all cores)."""
+    """Resize the worker pool used by every kernel (0: ``VFMPC_THREADS`` or all cores).
+
+    ``n`` must be an int in ``[0, 4096]`` (else ValueError). If the operating system refuses
+    the threads (a process or address-space limit), RuntimeError says so and the previous
+    pool stays in use."""
 
 def num_threads() -> int:
-    """Number of worker threads the kernels run on."""
+    """Number of worker threads the kernels run on. The default pool starts on first use;
+    if its threads cannot start, this (and every kernel) raises RuntimeError."""
 
 # --- Flow propagation and scoring (rust/flow.rs, rust/score.rs, rust/py_flow.rs) --------
 #
@@ -27,6 +32,12 @@ def num_threads() -> int:
 # and they are checked for NaN/inf (ValueError) as they are read; kernels are checked in
 # full. float32 arrays are read in place when C-contiguous, else copied once; another
 # dtype raises TypeError. The GIL is released while the kernels run.
+#
+# Sizes (checked before anything is allocated, in microseconds; ValueError naming the
+# argument): H in [1, 4096], h, w >= 1, k odd, and the result shape [M, P, h, w] must be
+# addressable like a numpy array (the product of its nonzero dimensions times 4 bytes fits
+# in a signed 64-bit size). M = 0 gives empty results. A valid result that cannot be
+# allocated raises MemoryError.
 
 def propagate_cdna(
     kernels: NDArray[np.float32],
@@ -67,7 +78,16 @@ def score_cdna(
     - ``cost="distance"``: ``−Σ_yx P(y,x)·‖(y,x)−g‖ / Σ_yx P(y,x)`` (expected distance; if
       no mass is left in the image, the image diagonal). ``goal_sigma`` must be 0.
 
-    ``eps`` must be finite and > 0, ``goal_sigma`` finite and >= 0.
+    ``eps`` must be finite and > 0, ``goal_sigma`` finite and >= 0 (other numbers,
+    including ints too large for a float, raise ValueError). A ``goal_sigma`` so small that
+    ``1/2σ²`` overflows (below ~1e-154) gives the limit σ → 0, still finite: only a goal
+    exactly on a pixel collects probability, ``log(P(g) + eps)``; between pixels
+    ``log(eps)``.
+
+    For kernels and masks >= 0 (the model's normalised kernels and softmax masks) every
+    score is finite. Negative values can make ``P(g) + eps <= 0``, whose log is NaN (CEM
+    ranks NaN last); values so large that a propagated probability overflows float32 give
+    inf or NaN.
     """
 
 def score_dense(
@@ -102,9 +122,28 @@ class CEMPlanner:
     A full covariance needs ``elites`` well above ``dim``; with many untied steps, or with
     optima on the bounds, ``"diag"`` converges more reliably.
 
-    Arguments (all validated; bad values raise ValueError/TypeError naming the argument;
-    size limits: ``M*H*A <= 2**24`` per ask, ``dim <= 2048`` for a full covariance, ``H <=
-    1024`` with coloured noise, bounds/std magnitudes ``<= 1e150``):
+    Arguments (all validated; bad values raise ValueError/TypeError naming the argument,
+    never OverflowError, also for ints beyond 64 bits). Size limits: ``M <= 2**20``,
+    ``H <= 4096``, ``iterations <= 1000`` (here and in ``plan``), ``M*H*A <= 2**24`` per
+    ask, ``dim <= 256`` for a full covariance, ``H <= 256`` with coloured noise, magnitudes
+    of bounds, ``init_std`` and ``min_std`` ``<= 3.4028235e38`` (the float32 range, so that
+    ``mean`` and ``std`` stay finite). Within them one ask + tell takes at most about two
+    seconds on one core (at ``M*H*A = 2**24`` with the largest full covariance or coloured
+    horizon); sampling and refitting a full covariance, and synthesising coloured noise, are
+    matrix products.
+
+    Threads: one planner may be shared by several threads. Every call is atomic and calls
+    are serialized (``plan`` holds the planner for all its rounds); a thread that finds the
+    planner busy waits with the GIL released. Calls from ``plan``'s objective (same thread)
+    to the planner's state (``ask``, ``tell``, ``plan``, ``best``, ``shift``, ``reset``,
+    ``mean``, ``std``, ``covariance``, ``iteration``, ``population``, ``pending``) raise
+    ``RuntimeError("CEMPlanner.plan() is running: ...")``; the configuration properties
+    (``action_dim``, ``horizon``, ``samples``, ...) and ``repr`` stay readable. An
+    objective that waits for another thread which itself calls this planner deadlocks:
+    give such threads their own planner. Interleaved ``ask``/``tell`` pairs from several
+    threads are each atomic but may pair one thread's ``tell`` with another's ``ask``
+    (ValueError "no pending samples" or a refit on the other samples): share a planner
+    across threads through ``plan`` or an outer lock.
 
     - ``action_dim`` (A), ``horizon`` (H): ints >= 1.
     - ``low``, ``high``: per-action bounds, length A, finite, ``low <= high``; default
