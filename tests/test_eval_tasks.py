@@ -84,6 +84,58 @@ def test_suite_level_errors():
         parse_tasks([TASK], "s.json")
 
 
+@pytest.mark.parametrize(
+    "changes,message",
+    [
+        ({"steps": 1001}, r"tasks\[0\]\.steps: expected an integer <= 1000, got 1001"),
+        ({"steps": 10**7}, r"tasks\[0\]\.steps: expected an integer <= 1000"),
+        ({"designated": [{"object": 0, "local": [0, 0]}] * 17, "goals": [{"offset_px": [0, 1]}] * 17},
+         r"tasks\[0\]\.designated: at most 16 points per task, got 17"),
+    ],
+)
+def test_task_limits(changes, message):
+    with pytest.raises(ValueError, match=r"^big\.json: " + message):
+        parse_tasks(suite_with(**changes), "big.json")
+    parse_tasks(suite_with(steps=1000), "big.json")  # the limit itself is allowed
+
+
+def test_suite_limits_are_checked_before_any_task_is_parsed():
+    many = {"tasks": [dict(TASK, name=f"t{i}") for i in range(1001)]}
+    with pytest.raises(ValueError, match=r"^s\.json: tasks: at most 1000 tasks per file, got 1001$"):
+        parse_tasks(many, "s.json")
+    with pytest.raises(ValueError, match=r"^s\.json: image_size: expected an integer <= 1024, got 4096$"):
+        parse_tasks({"image_size": 4096, "tasks": [TASK]}, "s.json")
+    deep: object = 1.0
+    for _ in range(40):
+        deep = [deep]
+    with pytest.raises(ValueError, match=r"^s\.json: nested more than 32 levels deep"):
+        parse_tasks({"tasks": [dict(TASK, pusher=deep)]}, "s.json")
+
+
+def test_oversized_and_deeply_nested_files_are_one_line_errors(tmp_path):
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 200_000 + "]" * 200_000)  # beyond the JSON decoder's recursion limit
+    with pytest.raises(ValueError, match=r"deep\.json: nested too deeply to be a task file") as info:
+        load_tasks(deep)
+    assert "\n" not in str(info.value)
+    huge = tmp_path / "huge.json"
+    huge.write_text(json.dumps(suite_with()) + " " * (16 << 20))
+    with pytest.raises(ValueError, match=r"^huge\.json: \d+ bytes, more than a task file may hold"):
+        load_tasks(huge)
+
+
+def test_eval_cli_reports_a_task_file_beyond_the_limits_in_one_line(tmp_path, capsys):
+    from vfmpc.cli import main as cli_main
+
+    path = tmp_path / "long.json"
+    path.write_text(json.dumps(suite_with(steps=10**7)))
+    assert cli_main(["eval", "--tasks", str(path), "--methods", "random"]) == 2
+    err = capsys.readouterr().err
+    assert err == "vfmpc eval: error: long.json: tasks[0].steps: expected an integer <= 1000, got 10000000\n"
+    assert cli_main(["eval", "--tasks", "default", "--methods", "random", "--steps", "1001"]) == 2
+    assert capsys.readouterr().err == "vfmpc eval: error: steps: at most 1000 (as in a task file), got 1001\n"
+
+
 def test_load_tasks_reports_missing_files_and_bad_json(tmp_path):
     with pytest.raises(ValueError, match="neither a built-in suite"):
         load_tasks(tmp_path / "missing.json")

@@ -17,6 +17,7 @@ import numpy as np
 from vfmpc.control.controller import Controller, PlanRecord
 from vfmpc.control.mpc import VisualMPCOptions
 from vfmpc.control.tracking import FlowTracker, check_tracker, ground_truth_pixels, make_tracker
+from vfmpc.eval.tasks import LIMITS as TASK_LIMITS
 from vfmpc.eval.tasks import Task, TaskSuite
 
 __all__ = [
@@ -54,6 +55,8 @@ class EvalConfig:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"{name}: expected >= 1, got {value}")
+        if self.steps is not None and self.steps > TASK_LIMITS["steps"]:
+            raise ValueError(f"steps: at most {TASK_LIMITS['steps']} (as in a task file), got {self.steps}")
 
 
 @dataclass

@@ -25,6 +25,11 @@ A task file is JSON::
 
 Errors raise ``InputError`` (a ``ValueError``) naming the file and the field, e.g.
 ``suite.json: tasks[2].designated[0].object: index 3 out of range (the task has 2 objects)``.
+
+Limits (``LIMITS``; each a one-line ``InputError`` naming the file and the field): at most
+1,000 tasks per file, 1,000 steps per task, 16 designated points per task, a file of at most
+16 MB, JSON nested at most 32 levels deep (a valid file needs 6); ``image_size`` in [16,
+1024] (``vfmpc.sim.env.MAX_IMAGE_SIZE``, the simulator's framebuffer).
 """
 from __future__ import annotations
 
@@ -40,7 +45,7 @@ from vfmpc.control.tracking import DesignatedPoint, ground_truth_pixels
 from vfmpc.errors import InputError
 from vfmpc.fields import check_fields
 
-__all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SUITES", "GOAL_TYPES"]
+__all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SUITES", "GOAL_TYPES", "LIMITS"]
 
 TASKS_DIR = Path(__file__).with_name("tasks")
 BUILTIN_SUITES = ("default", "rotate", "tune", "mixed", "mixed_tune")
@@ -48,6 +53,9 @@ GOAL_TYPES = ("offset_px", "pixel", "world")
 _SUITE_FIELDS = ("image_size", "description", "tasks")
 _TASK_FIELDS = ("name", "seed", "robot", "steps", "pusher", "objects", "designated", "goals")
 _REQUIRED_TASK_FIELDS = _TASK_FIELDS
+# What one task file may ask for: enough for any suite (the built-in ones have 10 tasks of
+# 15 steps), small enough that a typo cannot start a run of days or exhaust memory.
+LIMITS = {"tasks": 1000, "steps": 1000, "designated": 16, "file_bytes": 16 << 20, "nesting": 32}
 
 
 @dataclass(frozen=True)
@@ -129,6 +137,19 @@ def _int(value: Any, field: str, minimum: int | None = None, maximum: int | None
     return int(value)
 
 
+def _nesting(data: Any) -> int:
+    """Levels of nested lists and dicts in decoded JSON, counted up to one past the limit
+    (breadth first: no recursion, and deep input stops early)."""
+    depth, level = 0, [data]
+    while depth <= LIMITS["nesting"]:
+        containers = [v for v in level if isinstance(v, (list, dict))]
+        if not containers:
+            break
+        depth += 1
+        level = [x for c in containers for x in (c.values() if isinstance(c, dict) else c)]
+    return depth
+
+
 def _numbers(value: Any, field: str, lengths: tuple[int, ...]) -> tuple[float, ...]:
     want = " or ".join(str(n) for n in lengths)
     if not isinstance(value, (list, tuple)) or len(value) not in lengths:
@@ -152,7 +173,7 @@ def _parse_task(data: Any, where: str, image_size: int) -> Task:
         raise ValueError(f"{where}.name: expected a non-empty string, got {name!r}")
     seed = _int(data["seed"], f"{where}.seed", 0)
     robot = _int(data["robot"], f"{where}.robot", 0)
-    steps = _int(data["steps"], f"{where}.steps", 1)
+    steps = _int(data["steps"], f"{where}.steps", 1, LIMITS["steps"])
     pusher = _numbers(data["pusher"], f"{where}.pusher", (2,))
 
     raw_objects = data["objects"]
@@ -168,6 +189,8 @@ def _parse_task(data: Any, where: str, image_size: int) -> Task:
     raw_points = data["designated"]
     if not isinstance(raw_points, list) or not raw_points:
         raise ValueError(f"{where}.designated: expected a non-empty list of points")
+    if len(raw_points) > LIMITS["designated"]:
+        raise ValueError(f"{where}.designated: at most {LIMITS['designated']} points per task, got {len(raw_points)}")
     points = []
     for j, p in enumerate(raw_points):
         at = f"{where}.designated[{j}]"
@@ -209,6 +232,8 @@ def parse_tasks(data: Any, source: str = "tasks") -> TaskSuite:
     try:
         if not isinstance(data, Mapping):
             raise ValueError(f"expected a JSON object with a 'tasks' list, got {type(data).__name__}")
+        if _nesting(data) > LIMITS["nesting"]:
+            raise ValueError(f"nested more than {LIMITS['nesting']} levels deep (a task file needs 6)")
         check_fields(data, _SUITE_FIELDS, ("tasks",))
         from vfmpc.sim.env import MAX_IMAGE_SIZE
 
@@ -219,6 +244,8 @@ def parse_tasks(data: Any, source: str = "tasks") -> TaskSuite:
         raw = data["tasks"]
         if not isinstance(raw, list) or not raw:
             raise ValueError("tasks: expected a non-empty list")
+        if len(raw) > LIMITS["tasks"]:
+            raise ValueError(f"tasks: at most {LIMITS['tasks']} tasks per file, got {len(raw)}")
         tasks = tuple(_parse_task(t, f"tasks[{i}]", image_size) for i, t in enumerate(raw))
         seen: dict[str, int] = {}
         for i, t in enumerate(tasks):
@@ -237,6 +264,9 @@ def load_tasks(spec: str | Path) -> TaskSuite:
         raise InputError(
             f"tasks: {str(spec)!r} is neither a built-in suite ({', '.join(BUILTIN_SUITES)}) nor a file"
         )
+    size = path.stat().st_size
+    if size > LIMITS["file_bytes"]:
+        raise InputError(f"{path.name}: {size} bytes, more than a task file may hold ({LIMITS['file_bytes']})")
     try:
         data = json.loads(path.read_bytes().decode("utf-8"))
     except UnicodeDecodeError as exc:
