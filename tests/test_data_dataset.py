@@ -95,7 +95,10 @@ def test_corrupt_or_truncated_shard_is_an_error_naming_the_file(root, tmp_path):
     data = bytearray((tmp_path / "shard-00001.h5").read_bytes())
     data[offset:offset + 64] = b"\xff" * 64
     (tmp_path / "shard-00001.h5").write_bytes(bytes(data))
-    ds = PushDataset(tmp_path, seq_len=3, split="all")
-    with pytest.raises(ShardError, match="shard-00001.h5"):
+    # The chunk's checksum no longer matches: the construction reads everything once.
+    with pytest.raises(ShardError, match=r"shard-00001\.h5: corrupt shard, checksum mismatch"):
+        PushDataset(tmp_path, seq_len=3, split="all")
+    ds = PushDataset(tmp_path, seq_len=3, split="all", verify=False)
+    with pytest.raises(ShardError, match=r"shard-00001\.h5: .*checksum mismatch"):
         for i in range(len(ds)):
             ds[i]

@@ -9,7 +9,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from vfmpc.data.shards import ShardError, list_shards, read_header
+from vfmpc.data.shards import (ShardError, check_same_settings, list_shards, read_failure, read_header,
+                               verify_shard, warn_unchecked)
 from vfmpc.errors import InputError, InputNotFoundError
 
 
@@ -62,11 +63,15 @@ class PushDataset(Dataset):
     works with ``DataLoader(num_workers>0)``), or all up front with ``in_memory=True``
     (about 12 KB per 64x64 frame). The split is by shard (see :func:`split_shards`). An unreadable or
     inconsistent shard raises ``ShardError`` (a ``ValueError``) naming the file; nothing is
-    skipped silently.
+    skipped silently. Every shard of ``root`` (both splits) must share steps, image size,
+    action and state dimensions. With ``verify`` (default) every dataset of the split's
+    shards is read once here, so a checksum mismatch stops the construction, not a training
+    run hours later; shards written without checksums load with an ``UncheckedShardWarning``.
     """
 
     def __init__(self, root: str | os.PathLike, seq_len: int, split: str = "train",
-                 val_fraction: float = 0.1, stride: int = 1, in_memory: bool = False) -> None:
+                 val_fraction: float = 0.1, stride: int = 1, in_memory: bool = False,
+                 verify: bool = True) -> None:
         root = Path(root)
         if not root.is_dir():
             raise ValueError(f"root: {root} is not a folder")
@@ -80,13 +85,12 @@ class PushDataset(Dataset):
         self.paths = split_shards(all_paths, split, val_fraction)
         self.seq_len = seq_len
         self.split = split
-        headers = [read_header(p) for p in self.paths]
+        # All shards, not just this split's: train and val must hold the same kind of data.
+        all_headers = {p: read_header(p) for p in all_paths}
+        check_same_settings(all_paths, [all_headers[p] for p in all_paths])
+        headers = [all_headers[p] for p in self.paths]
+        warn_unchecked(self.paths, headers)
         first = headers[0]
-        for path, header in zip(self.paths, headers):
-            for key in ("image_size", "action_dim", "state_dim"):
-                if header.get(key) != first.get(key):
-                    raise ShardError(f"{path}: {key}={header.get(key)} differs from "
-                                     f"{self.paths[0].name} ({first.get(key)})")
         self.image_size = int(first["image_size"])
         self.action_dim = int(first["action_dim"])
         self.state_dim = int(first["state_dim"])
@@ -109,8 +113,11 @@ class PushDataset(Dataset):
                         for i in range(len(self.paths))]
         self.close()
         self._images: list[np.ndarray] | None = None
-        if in_memory:
+        if in_memory:  # reading verifies the images' checksums
             self._images = [self._read(i, "images", slice(None)) for i in range(len(self.paths))]
+        if verify:
+            for path in self.paths:
+                verify_shard(path, skip=("images", "actions", "states") if in_memory else ("actions", "states"))
 
     def __len__(self) -> int:
         return len(self._index)
@@ -137,7 +144,7 @@ class PushDataset(Dataset):
             raise
         except (OSError, KeyError, ValueError) as exc:
             raise ShardError(f"{self.paths[shard_id]}: corrupt or truncated shard while reading "
-                             f"{name!r} ({exc})") from exc
+                             f"{name!r}: {read_failure(exc)}") from exc
 
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         if not -len(self) <= item < len(self):

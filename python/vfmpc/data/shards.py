@@ -22,8 +22,14 @@ dataset                dtype, shape            meaning
 ``object_moved``       bool [E, T]             an object moved during step t
 ``straight_push``      bool [E]                a straight push through an object (``collect
                                                --through-share``), else random pushes
-``scenes``             str [E]                 the initial Scene as JSON (Scene.to_dict)
+``scenes``             bytes [E]               the initial Scene as JSON (Scene.to_dict),
+                                               fixed-length ASCII (``asstr()`` decodes it)
 =====================  ======================  ==========================================
+
+Checksums (format 2): every dataset carries HDF5's Fletcher-32 checksum per chunk, and the
+file is written with the HDF5 1.10 object format, whose headers (attributes, layout) are
+checksummed too; a read of changed bytes fails, and every reader reports it as a
+``ShardError`` naming the file. Format-1 shards (no checksums) still load, with a warning.
 
 File attributes: ``format_version``, ``image_size``, ``steps``, ``family``, ``action_dim``,
 ``state_dim``, ``lift``, ``max_step``, ``control_dt``, ``seed``, ``shard_index``,
@@ -32,21 +38,41 @@ File attributes: ``format_version``, ``image_size``, ``steps``, ``family``, ``ac
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vfmpc import files
 from vfmpc.errors import InputError
 from vfmpc.files import TEMP_MARK, atomic_write
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# Formats this vfmpc reads; 1 is format 2 without checksums (vlen-string scenes).
+READABLE_VERSIONS = (1, 2)
 SHARD_GLOB = "shard-*.h5"
 REQUIRED_DATASETS = ("images", "actions", "states", "robot", "seeds")
+# The settings every shard of one folder must share (a model trains on one of each).
+SHARED_ATTRS = ("steps", "image_size", "action_dim", "state_dim")
+# HDF5 1.10 object headers carry checksums (1.8's do not); 1.10 is from 2017.
+_LIBVER = ("v110", "latest")
 
 
 class ShardError(InputError):
-    """A shard file is missing, corrupt, truncated or inconsistent."""
+    """A shard file is missing, corrupt (checksum mismatch), truncated or inconsistent."""
+
+    def __init__(self, message: str = "") -> None:
+        # torch's DataLoader re-raises a worker's exception as type(exc)(formatted traceback);
+        # keep the original one-line message, whose last line is "...ShardError: <message>".
+        if "\nOriginal Traceback" in message:
+            last = message.rstrip().splitlines()[-1]
+            message = last.split("ShardError: ", 1)[-1]
+        super().__init__(message)
+
+
+class UncheckedShardWarning(UserWarning):
+    """Shards written before checksums (format 1): corruption in them goes undetected."""
 
 
 def shard_name(index: int) -> str:
@@ -58,16 +84,19 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray], scenes: list[str],
     """Write a shard atomically: to a temporary name in the same folder, then rename."""
     import h5py
 
-    with atomic_write(path) as tmp, h5py.File(tmp, "w") as f:
+    with atomic_write(path) as tmp, h5py.File(tmp, "w", libver=_LIBVER) as f:
         for name, value in arrays.items():
             if name == "images":
                 # one chunk per episode: a training window reads one decompression
                 f.create_dataset(name, data=value, chunks=(1, *value.shape[1:]),
-                                 compression="lzf")
+                                 compression="lzf", fletcher32=True)
             else:
-                f.create_dataset(name, data=value)
-        f.create_dataset("scenes", data=np.array(scenes, dtype=object),
-                         dtype=h5py.string_dtype())
+                f.create_dataset(name, data=value, fletcher32=True)
+        # Fixed-length bytes: HDF5 filters (the checksum) cannot apply to variable-length
+        # strings. Scene JSON is ASCII (json.dumps escapes the rest).
+        encoded = [s.encode("ascii") for s in scenes]
+        f.create_dataset("scenes", data=np.array(encoded, dtype=f"S{max(map(len, encoded), default=1)}"),
+                         fletcher32=True)
         for key, value in attrs.items():
             f.attrs[key] = value
 
@@ -85,6 +114,7 @@ def read_header(path: Path) -> dict[str, Any]:
                 raise ShardError(f"{path}: corrupt shard, missing datasets {missing}")
             header = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
             header["shapes"] = {name: tuple(f[name].shape) for name in f}
+            header["checksums"] = all(f[name].fletcher32 for name in f)
     except ShardError:
         raise
     except (OSError, KeyError, RuntimeError) as exc:
@@ -96,25 +126,72 @@ def read_header(path: Path) -> dict[str, Any]:
     if shapes["actions"][:2] != (e, t1 - 1) or shapes["states"][:2] != (e, t1):
         raise ShardError(f"{path}: inconsistent shapes images {shapes['images']}, "
                          f"actions {shapes['actions']}, states {shapes['states']}")
-    if header.get("format_version") != FORMAT_VERSION:
-        raise ShardError(f"{path}: format_version {header.get('format_version')!r}, "
-                         f"expected {FORMAT_VERSION}")
+    version = header.get("format_version")
+    if version not in READABLE_VERSIONS:
+        raise ShardError(f"{path}: format_version {version!r}, this vfmpc reads "
+                         f"{', '.join(map(str, READABLE_VERSIONS))}")
+    if version >= 2 and not header["checksums"]:
+        raise ShardError(f"{path}: format {version} shard without its checksums (rewritten by another tool?)")
     return header
+
+
+def warn_unchecked(paths: list[Path], headers: list[dict[str, Any]]) -> None:
+    """One warning naming the shards among ``paths`` that carry no checksums."""
+    unchecked = [p for p, h in zip(paths, headers) if not h["checksums"]]
+    if unchecked:
+        names = ", ".join(p.name for p in unchecked[:3]) + (", ..." if len(unchecked) > 3 else "")
+        warnings.warn(f"{unchecked[0].parent}: {len(unchecked)} shard(s) written without checksums "
+                      f"({names}); corruption in them cannot be detected (collect again for "
+                      f"checksummed shards)", UncheckedShardWarning, stacklevel=3)
+
+
+def check_same_settings(paths: list[Path], headers: list[dict[str, Any]]) -> None:
+    """``ShardError`` naming two shards that disagree on one of ``SHARED_ATTRS``."""
+    first = headers[0]
+    for path, header in zip(paths, headers):
+        for key in SHARED_ATTRS:
+            if header.get(key) != first.get(key):
+                raise ShardError(f"{path.parent}: shards disagree on {key}: {paths[0].name} has "
+                                 f"{first.get(key)}, {path.name} has {header.get(key)} (collect each "
+                                 f"setting into its own folder)")
+
+
+def verify_shard(path: Path, skip: tuple[str, ...] = ()) -> None:
+    """Reads every dataset of ``path`` (but ``skip``) once, so that a checksum mismatch
+    anywhere is a ``ShardError`` now rather than in the middle of a training run."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            for name in f:
+                if name in skip:
+                    continue
+                data = f[name]
+                if data.chunks and data.ndim:  # chunk by chunk: one episode of images at a time
+                    for start in range(0, data.shape[0], data.chunks[0]):
+                        data[start:start + data.chunks[0]]
+                else:
+                    data[()]
+    except (OSError, KeyError, RuntimeError) as exc:
+        raise ShardError(f"{path}: corrupt shard, {read_failure(exc)}") from exc
+
+
+def read_failure(exc: BaseException) -> str:
+    """What a failed HDF5 read means, for a one-line error."""
+    if "filter returned failure" in str(exc):
+        return f"checksum mismatch ({exc})"
+    return f"unreadable data ({exc})"
 
 
 def list_shards(root: Path) -> list[Path]:
     """Finished shard files under ``root`` in index order (temporary files excluded)."""
-    root = Path(root)
-    return sorted(p for p in root.glob(SHARD_GLOB) if TEMP_MARK not in p.name)
+    return files.list_finished(root, SHARD_GLOB)
 
 
 def remove_stale_temporaries(root: Path) -> list[Path]:
-    """Delete leftovers of interrupted writes (a killed worker cannot clean up)."""
-    root = Path(root)
-    stale = sorted([*root.glob(f"shard-*.h5{TEMP_MARK}*"), *root.glob(f"*.json{TEMP_MARK}*")])
-    for p in stale:
-        p.unlink(missing_ok=True)
-    return stale
+    """Delete leftovers of interrupted shard and manifest writes (a killed worker cannot
+    clean up); only while no other process writes into ``root``."""
+    return files.remove_stale_temporaries(root, (SHARD_GLOB, "*.json"))
 
 
 def shape_names_json(names: tuple[str, ...]) -> str:
