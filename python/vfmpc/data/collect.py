@@ -4,8 +4,10 @@ Episodes come from ``vfmpc.data.episodes`` (each from its seed alone, so the dat
 depend on the number of workers or on interruptions). Shards are written to a
 temporary name and renamed when complete; rerunning the same command skips finished shards.
 A ``collection.json`` in the output folder records the settings, and a rerun with different
-settings is refused (use a new ``--out``). Only one ``vfmpc collect`` may write to a folder
-at a time.
+settings is refused (use a new ``--out``), as is a folder that holds shards but no
+``collection.json`` (their settings are unknown) and a finished shard whose own settings
+differ from the manifest's. Only one ``vfmpc collect`` may write to a folder at a time; it
+removes what killed writes left there when it starts.
 """
 from __future__ import annotations
 
@@ -97,6 +99,11 @@ def collect_shard(cfg: CollectConfig, shard: int, out_dir: str) -> dict[str, flo
 def _check_manifest(out: Path, cfg: CollectConfig) -> None:
     path = out / MANIFEST
     wanted = cfg.to_json()
+    if not path.exists() and shard_io.list_shards(out):
+        found = len(shard_io.list_shards(out))
+        raise InputError(f"--out {out}: holds {found} shard file(s) but no {MANIFEST}, so the settings "
+                         f"they were collected with are unknown; collect into a new folder (or move the "
+                         f"shards out, or restore {MANIFEST})")
     if path.exists():
         try:
             existing = json.loads(path.read_text())
@@ -145,6 +152,12 @@ def collect(cfg: CollectConfig, out: Path, workers: int = 1, progress: bool = Tr
             if header.get("episodes") != len(cfg.shard_episodes(shard)):
                 raise shard_io.ShardError(f"{path}: holds {header.get('episodes')} episodes, "
                                           f"expected {len(cfg.shard_episodes(shard))}")
+            theirs = {k: header.get(k) for k in ("steps", "image_size", "family", "lift", "seed")}
+            ours = {"steps": cfg.steps, "image_size": cfg.image_size, "family": cfg.family,
+                    "lift": cfg.lift, "seed": cfg.seed}
+            if theirs != ours:
+                diff = ", ".join(f"{k} {theirs[k]!r} (manifest: {ours[k]!r})" for k in ours if theirs[k] != ours[k])
+                raise shard_io.ShardError(f"{path}: collected with other settings than {MANIFEST}: {diff}")
         else:
             todo.append(shard)
     done_episodes = cfg.episodes - sum(len(cfg.shard_episodes(s)) for s in todo)
