@@ -41,11 +41,12 @@ from vfmpc.model.checkpoint import (
     FORMAT,
     VERSION,
     CheckpointError,
-    atomic_torch_save,
     load_model_state,
+    prepare_run_dir,
     read_checkpoint,
     resolve_checkpoint,
-    save_weights,
+    save_run_state,
+    weights_payload,
 )
 from vfmpc.model.metrics import score_rollout
 from vfmpc.model.predictor import choose_device, configure_threads
@@ -390,6 +391,8 @@ def setup_run(
     if device is None and ranks.active and torch.cuda.is_available():
         device = f"cuda:{ranks.local_rank}"
     dev = choose_device(device)
+    if ranks.main:  # what a killed run left: temporary files, a half-written step
+        prepare_run_dir(out, (CHECKPOINT_NAME, WEIGHTS_NAME))
     torch.manual_seed(settings.seed)
     model = CDNA(config).to(dev)
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
@@ -466,21 +469,20 @@ def save_checkpoint(run: TrainingRun, elapsed: float) -> None:
     (``model.pt``, what ``load_predictor`` reads); written by the main rank only."""
     if not run.ranks.main:
         return
-    atomic_torch_save(
-        {
-            "format": FORMAT,
-            "version": VERSION,
-            "config": run.config.to_json(),
-            "model": {k: v.detach().cpu() for k, v in run.model.state_dict().items()},
-            "optimizer": run.optimiser.state_dict(),
-            "step": run.step,
-            "elapsed_s": elapsed,
-            "train": _settings_dict(run.settings),
-            "rng": rng_snapshot(),
-        },
-        run.out / CHECKPOINT_NAME,
-    )
-    save_weights(run.out / WEIGHTS_NAME, run.config, run.model.state_dict())
+    training = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": run.config.to_json(),
+        "model": {k: v.detach().cpu() for k, v in run.model.state_dict().items()},
+        "optimizer": run.optimiser.state_dict(),
+        "step": run.step,
+        "elapsed_s": elapsed,
+        "train": _settings_dict(run.settings),
+        "rng": rng_snapshot(),
+    }
+    # Both files of one step, switched together: a kill never leaves them disagreeing.
+    save_run_state(run.out, run.step, {CHECKPOINT_NAME: training,
+                                       WEIGHTS_NAME: weights_payload(run.config, run.model.state_dict())})
 
 
 def log_row(run: TrainingRun, losses: StepLosses, batch: int, elapsed: float, per_epoch: int) -> dict[str, Any]:
