@@ -93,10 +93,13 @@ def test_suite_level_errors():
          r"tasks\[0\]\.designated: at most 16 points per task, got 17"),
     ],
 )
-def test_task_limits(changes, message):
+def test_task_limits(tmp_path, changes, message):
+    path = tmp_path / "big.json"
+    path.write_text(json.dumps(suite_with(**changes)))
     with pytest.raises(ValueError, match=r"^big\.json: " + message):
-        parse_tasks(suite_with(**changes), "big.json")
-    parse_tasks(suite_with(steps=1000), "big.json")  # the limit itself is allowed
+        load_tasks(path)
+    path.write_text(json.dumps(suite_with(steps=1000)))
+    assert load_tasks(path).tasks[0].steps == 1000  # the limit itself is allowed
 
 
 def test_suite_limits_are_checked_before_any_task_is_parsed():

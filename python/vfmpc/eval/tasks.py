@@ -27,7 +27,9 @@ Errors raise ``InputError`` (a ``ValueError``) naming the file and the field, e.
 ``suite.json: tasks[2].designated[0].object: index 3 out of range (the task has 2 objects)``.
 
 Limits (``LIMITS``; each a one-line ``InputError`` naming the file and the field): at most
-1,000 tasks per file, 1,000 steps per task, 16 designated points per task, a file of at most
+1,000 tasks per file, 1,000 steps per task of a file (``load_tasks``; ``parse_tasks`` leaves
+the steps of a task dict to its caller, which may override them), 16 designated points per
+task, a file of at most
 16 MB, JSON nested at most 32 levels deep (a valid file needs 6); ``image_size`` in [16,
 1024] (``vfmpc.sim.env.MAX_IMAGE_SIZE``, the simulator's framebuffer).
 """
@@ -173,7 +175,7 @@ def _parse_task(data: Any, where: str, image_size: int) -> Task:
         raise ValueError(f"{where}.name: expected a non-empty string, got {name!r}")
     seed = _int(data["seed"], f"{where}.seed", 0)
     robot = _int(data["robot"], f"{where}.robot", 0)
-    steps = _int(data["steps"], f"{where}.steps", 1, LIMITS["steps"])
+    steps = _int(data["steps"], f"{where}.steps", 1)
     pusher = _numbers(data["pusher"], f"{where}.pusher", (2,))
 
     raw_objects = data["objects"]
@@ -278,5 +280,8 @@ def load_tasks(spec: str | Path) -> TaskSuite:
     except OSError as exc:
         raise InputError(f"{path}: cannot read the task file ({exc.strerror or exc})") from None
     suite = parse_tasks(data, path.name)
+    for i, task in enumerate(suite.tasks):  # a file runs as written (a request may override steps)
+        if task.steps > LIMITS["steps"]:
+            raise InputError(f"{path.name}: tasks[{i}].steps: expected an integer <= {LIMITS['steps']}, got {task.steps}")
     return TaskSuite(str(spec) if str(spec) in BUILTIN_SUITES else path.stem, suite.image_size,
                      suite.tasks, suite.description)
