@@ -50,7 +50,7 @@ from vfmpc.fields import check_fields
 __all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SUITES", "GOAL_TYPES", "LIMITS"]
 
 TASKS_DIR = Path(__file__).with_name("tasks")
-BUILTIN_SUITES = ("default", "rotate", "tune", "mixed", "mixed_tune")
+BUILTIN_SUITES = ("default", "rotate", "tune", "mixed", "mixed_tune", "track", "track_tune")
 GOAL_TYPES = ("offset_px", "pixel", "world")
 _SUITE_FIELDS = ("image_size", "description", "tasks")
 _TASK_FIELDS = ("name", "seed", "robot", "steps", "pusher", "objects", "designated", "goals")
@@ -260,7 +260,7 @@ def parse_tasks(data: Any, source: str = "tasks") -> TaskSuite:
 
 
 def load_tasks(spec: str | Path) -> TaskSuite:
-    """A built-in suite by name (``default``, ``rotate``, ``tune``) or a task file path."""
+    """A built-in suite by name (``BUILTIN_SUITES``) or a task file path."""
     path = TASKS_DIR / f"{spec}.json" if str(spec) in BUILTIN_SUITES else Path(spec)
     if not path.is_file():
         raise InputError(
