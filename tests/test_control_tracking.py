@@ -1,13 +1,180 @@
-"""Designated-pixel tracking in PushEnv, checked against the simulator's projection."""
+"""Designated-pixel tracking: ``FlowTracker`` on synthetic image sequences of known motion
+(translation, rotation, an occluding band over the point, a same-coloured distractor, a
+static scene), in PushEnv (checked against the simulator's projection, also through a
+Gymnasium wrapper), and its bad input."""
 from __future__ import annotations
 
+import warnings
+
+import cv2
 import numpy as np
 import pytest
 
 from vfmpc.control import FlowTracker, OracleTracker, Servo, ground_truth_pixels, make_tracker, rescale_pixels
 from vfmpc.eval.tasks import load_tasks
 
+SIZE = 256  # the tracker's render size; pixels are given at 64x64
+TASK = 64
+SUPER = 4  # polygons are drawn at SUPER x SIZE and area-averaged: anti-aliased edges
+BACKGROUND = (107, 107, 112)  # the table's grey
+ROD = (190, 190, 186)
 
+
+def _polygon(image: np.ndarray, points: np.ndarray, colour: tuple[int, int, int]) -> None:
+    cv2.fillPoly(image, [np.round(points * SUPER).astype(np.int32)], colour, cv2.LINE_8)
+
+
+def _box(centre: np.ndarray, half: tuple[float, float], angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64) * half
+    return corners @ np.array([[c, s], [-s, c]]) + centre
+
+
+def _to_frame(canvas: np.ndarray) -> np.ndarray:
+    return cv2.resize(canvas, (SIZE, SIZE), interpolation=cv2.INTER_AREA)
+
+
+def _draw_object(canvas: np.ndarray, parts: list[np.ndarray], colour: tuple[int, int, int]) -> None:
+    """A flat-shaded block: its darker side faces (the face shifted down by 6 px) under it."""
+    side = tuple(int(0.6 * v) for v in colour)
+    for part in parts:
+        for k in range(1, 7):
+            _polygon(canvas, part + [0.0, k], side)
+    for part in parts:
+        _polygon(canvas, part, colour)
+
+
+def _scene(centre: np.ndarray, angle: float, shape: str = "box", colour=(200, 60, 60),
+           distractor: np.ndarray | None = None, band: float | None = None) -> np.ndarray:
+    canvas = np.full((SIZE * SUPER, SIZE * SUPER, 3), BACKGROUND, np.uint8)
+    if distractor is not None:  # a box of the same colour
+        _draw_object(canvas, [_box(distractor, (14.0, 10.0), 0.3)], colour)
+    if shape == "box":
+        parts = [_box(centre, (24.0, 12.0), angle)]
+    else:  # an L: two bars sharing a corner
+        c, s = np.cos(angle), np.sin(angle)
+        rot = np.array([[c, s], [-s, c]])
+        parts = [_box(centre + np.array([0.0, 14.0]) @ rot, (26.0, 6.0), angle),
+                 _box(centre + np.array([-20.0, 0.0]) @ rot, (6.0, 20.0), angle)]
+    _draw_object(canvas, parts, colour)
+    if band is not None:  # the pusher rod: a vertical band from the top of the image
+        cv2.rectangle(canvas, (int((band - 6) * SUPER), 0), (int((band + 6) * SUPER), int(200 * SUPER)), ROD, -1)
+    return _to_frame(canvas)
+
+
+def _moved(point: np.ndarray, centre0: np.ndarray, centre: np.ndarray, angle: float) -> np.ndarray:
+    """Where a point fixed to the object goes ((x, y) at SIZE) when the object's centre
+    moves from centre0 to centre and it turns by ``angle`` (image rotation)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return (point - centre0) @ np.array([[c, s], [-s, c]]) + centre
+
+
+def _task_pixels(xy: np.ndarray) -> np.ndarray:
+    return rescale_pixels(np.atleast_2d(xy)[:, ::-1], SIZE, TASK)
+
+
+def _run(frames: list[np.ndarray], truth: list[np.ndarray], tracker: FlowTracker | None = None) -> np.ndarray:
+    tracker = tracker or FlowTracker(TASK, size=SIZE)
+    tracker.reset_frame(frames[0], _task_pixels(truth[0]))
+    errors = [np.linalg.norm(tracker.update(f) - _task_pixels(p), axis=1).max() for f, p in zip(frames[1:], truth[1:])]
+    return np.array(errors)
+
+
+def test_translation_is_followed_to_a_tenth_of_a_pixel():
+    centre0, point = np.array([90.0, 120.0]), np.array([108.0, 125.0])  # near the box's edge
+    frames, truth = [], []
+    for t in range(11):
+        centre = centre0 + t * np.array([7.0, 3.5])  # ~2 px at 64x64 per step
+        frames.append(_scene(centre, 0.0))
+        truth.append(_moved(point, centre0, centre, 0.0))
+    errors = _run(frames, truth)
+    assert errors.max() < 0.1, errors
+
+
+def test_a_turning_L_is_followed():
+    centre0, point = np.array([128.0, 128.0]), np.array([148.0, 143.0])  # the end of a bar
+    frames, truth = [], []
+    for t in range(13):
+        angle, centre = np.radians(4.0 * t), centre0 + t * np.array([2.0, 1.0])
+        frames.append(_scene(centre, angle, shape="L", colour=(40, 160, 200)))
+        truth.append(_moved(point, centre0, centre, angle))
+    errors = _run(frames, truth)
+    assert errors.max() < 0.2, errors
+
+
+def test_the_point_is_recovered_after_a_band_hides_it():
+    """A rod-coloured band sweeps over the designated point while the box creeps on: the
+    estimate stays near while it is hidden and is back on the point once the band has
+    passed."""
+    centre0, point = np.array([120.0, 130.0]), np.array([126.0, 128.0])
+    frames, truth, hidden = [], [], []
+    for t in range(14):
+        centre = centre0 + t * np.array([1.5, 0.5])
+        band = 60.0 + 10.0 * t  # passes the point around t = 6..8
+        frames.append(_scene(centre, 0.0, colour=(60, 200, 90), band=band))
+        truth.append(_moved(point, centre0, centre, 0.0))
+        hidden.append(abs(band - truth[-1][0]) < 6.0)
+    errors = _run(frames, truth)
+    hidden = np.array(hidden[1:])
+    assert hidden.sum() >= 1 and not hidden[-4:].any()
+    assert errors[hidden].max() < 1.0, errors
+    assert errors[-4:].max() < 0.15, errors
+
+
+def test_a_same_coloured_distractor_beside_the_push_is_not_followed():
+    centre0, point = np.array([100.0, 110.0]), np.array([112.0, 104.0])
+    distractor = np.array([150.0, 140.0])
+    frames, truth = [], []
+    for t in range(11):
+        centre = centre0 + t * np.array([3.0, 1.0])  # passes 8-14 px from the distractor
+        frames.append(_scene(centre, np.radians(1.0 * t), distractor=distractor))
+        truth.append(_moved(point, centre0, centre, np.radians(1.0 * t)))
+    errors = _run(frames, truth)
+    assert errors.max() < 0.2, errors
+
+
+def test_no_drift_on_a_static_scene():
+    centre, point = np.array([128.0, 128.0]), np.array([140.0, 132.0])
+    frame = _scene(centre, 0.3, colour=(90, 90, 40))
+    errors = _run([frame] * 12, [point] * 12)
+    assert errors.max() <= 0.01, errors
+
+
+def test_a_point_on_the_background_warns_and_stays_put():
+    frames = [_scene(np.array([100.0 + 4 * t, 100.0]), 0.0) for t in range(5)]
+    tracker = FlowTracker(TASK, size=SIZE)
+    background = np.array([[50.0, 10.0]])  # (row, col) at 64: bare table
+    with pytest.warns(UserWarning, match=r"pixels\[0\].*background"):
+        tracker.reset_frame(frames[0], background)
+    for frame in frames[1:]:
+        assert np.array_equal(tracker.update(frame), background)
+
+
+def test_bad_input_names_the_argument():
+    frame = _scene(np.array([128.0, 128.0]), 0.0)
+    tracker = FlowTracker(TASK, size=SIZE)
+    with pytest.raises(ValueError, match=r"pixels\[1\]: \[64.0, 3.0\] lies outside the 64x64 image"):
+        tracker.reset_frame(frame, np.array([[32.0, 32.0], [64.0, 3.0]]))
+    with pytest.raises(ValueError, match=r"pixels\[0\]"):
+        tracker.reset_frame(frame, np.array([[-1.0, 10.0]]))
+    with pytest.raises(ValueError, match="pixels"):
+        tracker.reset_frame(frame, np.zeros(2))
+    tracker.reset_frame(frame, np.array([[32.0, 32.0]]))
+    with pytest.raises(ValueError, match="frame"):
+        tracker.update(np.zeros((32, 32, 3), np.uint8))
+    with pytest.raises(ValueError, match="frame"):
+        tracker.update(np.zeros((SIZE, SIZE, 3), np.float32))
+    with pytest.raises(ValueError, match="size"):
+        FlowTracker(TASK, size=8)
+    with pytest.raises(ValueError, match="radius"):
+        FlowTracker(TASK, radius=-1.0)
+    with pytest.raises(ValueError, match="tracker"):
+        make_tracker("magic", 64)
+    with pytest.raises(ValueError, match="points"):
+        make_tracker("oracle", 64)
+
+
+# -- in the simulator -------------------------------------------------------------------------
 def test_rescale_pixels_matches_the_camera_at_both_resolutions(env):
     task = load_tasks("default").tasks[0]
     env.reset(seed=task.seed, options={"scene": task.scene()})
@@ -17,59 +184,62 @@ def test_rescale_pixels_matches_the_camera_at_both_resolutions(env):
     assert np.allclose(rescale_pixels(low, 64, 256), high, atol=1e-9)
 
 
-@pytest.mark.parametrize("task_index", [0, 2, 5])
-def test_dis_tracking_follows_a_pushed_object(env, task_index):
-    """Push the object with the servoing baseline (guided by ground truth, so the push is
-    the same whatever the tracker does) and follow its designated pixel with DIS flow."""
-    task = load_tasks("default").tasks[task_index]
+def _servo_push(env, task, tracker, steps):
+    """Push with the ground-truth servo (the push is the same whatever the tracker does);
+    the tracker's error at each step."""
     obs, _ = env.reset(seed=task.seed, options={"scene": task.scene()})
-    start, goals = task.resolve(env, 64)
+    start, goals = task.resolve(env.unwrapped, 64)
     pusher = Servo()
-    pusher.reset(env, obs, start, goals, OracleTracker(task.designated, 64))
-    tracker = FlowTracker(64, size=256)
+    pusher.reset(env.unwrapped, obs, start, goals, OracleTracker(task.designated, 64))
     tracker.reset(env, obs, start)
-    moved = 0.0
-    for _ in range(6):
-        obs, *_ = env.step(pusher.act(env, obs))
-        estimate = tracker.update(tracker.capture(env, obs))
-        truth = ground_truth_pixels(env, task.designated, 64)
-        assert np.linalg.norm(estimate - truth) < 1.5
-        moved = float(np.linalg.norm(truth - start))
-    assert moved > 2.0  # the object really moved: the test is not of a static scene
+    errors = []
+    for _ in range(steps):
+        obs, *_ = env.step(pusher.act(env.unwrapped, obs))
+        truth = ground_truth_pixels(env.unwrapped, task.designated, 64)
+        errors.append(np.linalg.norm(tracker.update(tracker.capture(env, obs)) - truth, axis=1).max())
+    return np.array(errors), float(np.linalg.norm(truth - start, axis=1).max())
 
 
-def test_tracking_two_points_through_a_rotation(env):
-    task = load_tasks("rotate").tasks[0]
-    obs, _ = env.reset(seed=task.seed, options={"scene": task.scene()})
-    start, goals = task.resolve(env, 64)
-    pusher = Servo()
-    pusher.reset(env, obs, start, goals, OracleTracker(task.designated, 64))
-    tracker = make_tracker("flow", 64, task.designated)
-    tracker.reset(env, obs, start)
-    yaw0 = env.object_pose(0)[2]
-    for _ in range(6):
-        obs, *_ = env.step(pusher.act(env, obs))
-        estimate = tracker.update(tracker.capture(env, obs))
-        truth = ground_truth_pixels(env, task.designated, 64)
-        assert np.linalg.norm(estimate - truth, axis=1).max() < 1.5
-    assert abs(env.object_pose(0)[2] - yaw0) > np.radians(3)
+@pytest.mark.parametrize("name", ["track05_rotate_ccw", "track07_hide"])
+def test_flow_tracking_follows_a_pushed_object_in_the_simulator(env, name):
+    """A two-point turn and a push the rod hides the point in (track_tune)."""
+    task = next(t for t in load_tasks("track_tune").tasks if t.name == name)
+    errors, moved = _servo_push(env, task, FlowTracker(64), 12)
+    assert moved > 1.5  # the object really moved: not a static scene
+    assert errors.max() < 1.0 and errors[-1] < 0.5, errors
 
 
-def test_tracker_on_the_observation_itself_and_bad_input(env):
+def test_the_tracker_reaches_the_env_through_gymnasium_wrappers():
+    import gymnasium as gym
+
+    import vfmpc.sim  # noqa: F401  (registers vfmpc/Push-v0)
+
+    env = gym.make("vfmpc/Push-v0")
+    try:
+        assert not hasattr(env, "render_camera")  # the wrapper does not forward it
+        task = load_tasks("default").tasks[1]
+        errors, _ = _servo_push(env, task, FlowTracker(64), 4)
+        assert errors.max() < 0.5, errors
+    finally:
+        env.close()
+
+
+def test_previous_tracker_stays_available_for_comparisons(env):
     task = load_tasks("default").tasks[1]
     obs, _ = env.reset(seed=task.seed, options={"scene": task.scene()})
     start, _ = task.resolve(env, 64)
-    tracker = FlowTracker(64, size=None)
+    tracker = make_tracker("flow_v1", 64, size=None)
     tracker.reset(env, obs, start)
     obs, *_ = env.step(np.zeros(2, np.float32))
     assert np.linalg.norm(tracker.update(tracker.capture(env, obs)) - start) < 0.5  # nothing moved
-    with pytest.raises(ValueError, match="frame"):
-        tracker.update(np.zeros((32, 32, 3), np.uint8))
-    with pytest.raises(ValueError, match="pixels"):
-        tracker.reset(env, obs, np.zeros(2))
     with pytest.raises(ValueError, match="preset"):
-        FlowTracker(64, preset="slow")
-    with pytest.raises(ValueError, match="tracker"):
-        make_tracker("magic", 64)
-    with pytest.raises(ValueError, match="points"):
-        make_tracker("oracle", 64)
+        make_tracker("flow_v1", 64, preset="slow")
+
+
+def test_warnings_are_not_raised_for_points_on_objects(env):
+    task = load_tasks("track_tune").tasks[0]
+    obs, _ = env.reset(seed=task.seed, options={"scene": task.scene()})
+    start, _ = task.resolve(env, 64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        FlowTracker(64).reset(env, obs, start)

@@ -139,7 +139,7 @@ def test_method_specs_parse_and_fail_clearly():
         ("teleport", "unknown method"),
         ("visual_mpc[cost=hinge]", "expected logprob or distance"),
         ("visual_mpc[cost=distance;goal_sigma=1]", r"visual_mpc\[cost=distance;goal_sigma=1.0\]: goal_sigma: .*cost=logprob"),
-        ("servo[tracker=camera]", "expected flow or oracle"),
+        ("servo[tracker=camera]", "expected one of flow, flow_v1, oracle"),
         ("visual_mpc[horizon=2;step_weights=1:1:1]", "one weight per horizon step"),
         ("random[cost=distance]", "takes no options"),
         ("visual_mpc[first_samples=many]", "bad value"),

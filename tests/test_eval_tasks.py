@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from vfmpc.eval.tasks import load_tasks, parse_tasks
+from vfmpc.eval.tasks import TASKS_DIR, load_tasks, parse_tasks
 
 TASK = {
     "name": "t0",
@@ -218,6 +218,55 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
     from vfmpc.eval.make_suites import main
     from vfmpc.eval.tasks import TASKS_DIR
 
-    assert main(["--out", str(tmp_path)]) == 0
+    assert main(["--out", str(tmp_path), "--suites", "default,rotate,tune,mixed,mixed_tune"]) == 0
     for name in ("default", "rotate", "tune", "mixed", "mixed_tune"):
         assert (tmp_path / f"{name}.json").read_text() == (TASKS_DIR / f"{name}.json").read_text()
+
+
+@pytest.mark.parametrize("name", ["track", "track_tune"])
+def test_tracking_suites_start_as_the_generator_draws_them(name):
+    """The first tasks (push, hide, sweep: a ground-truth servo push checks that the rod hides
+    the point) drawn again equal the committed ones (the whole suites: ``python -m
+    vfmpc.eval.make_suites --suites track,track_tune``, a few minutes)."""
+    from vfmpc.eval.make_suites import make_suite
+
+    drawn = make_suite(name, count=3)["tasks"]
+    committed = json.loads((TASKS_DIR / f"{name}.json").read_text())["tasks"][:3]
+    assert json.loads(json.dumps(drawn)) == committed
+
+
+def test_tracking_suites_cover_what_a_scene_holds(env):
+    """Shapes, colour classes (bright, dark, grey, near the table's or the walls' colour),
+    same-coloured distractors, points near an edge, the rod hiding the point, every camera,
+    two-point turns — in both suites, which share no scene."""
+    import colorsys
+
+    from vfmpc.eval.make_suites import TABLE_RGB, WALL_RGB, edge_distance, hidden
+
+    scenes = []
+    for name in ("track", "track_tune"):
+        suite = load_tasks(name)
+        assert len(suite.tasks) == 24 and suite.image_size == 64
+        assert {t.robot for t in suite.tasks} == set(range(10))
+        targets = [t.objects[0] for t in suite.tasks]
+        assert {o["shape"] for o in targets} == {"box", "cylinder", "L", "T"}
+        hsv = [colorsys.rgb_to_hsv(*o["rgba"][:3]) for o in targets]
+        assert sum(v >= 0.8 and s >= 0.55 for _, s, v in hsv) >= 4  # bright
+        assert sum(v <= 0.3 for _, _, v in hsv) >= 4  # dark
+        assert sum(s <= 0.12 for _, s, _ in hsv) >= 4  # grey
+        near = [min(np.abs(np.asarray(o["rgba"][:3]) - b).max() for b in (TABLE_RGB, WALL_RGB)) for o in targets]
+        assert sum(d <= 0.1 for d in near) >= 4  # within 0.1 of the table's or the walls' colour
+        same = [t for t in suite.tasks if any(o["rgba"] == t.objects[0]["rgba"] for o in t.objects[1:])]
+        assert len(same) >= 6
+        edges = [edge_distance(t.objects[0]["shape"], t.objects[0]["size"], p.local) for t in suite.tasks
+                 for p in t.designated]
+        assert sum(d <= 0.006 for d in edges) >= 6 and min(edges) >= 0.003 - 1e-9
+        kinds = [t.name.split("_")[1] for t in suite.tasks]
+        assert kinds.count("hide") >= 4 and kinds.count("sweep") >= 3 and kinds.count("rotate") >= 4
+        for task in suite.tasks:
+            if "rotate" in task.name:
+                assert len(task.designated) == 2 and all(g.kind == "world" for g in task.goals)
+            env.reset(seed=task.seed, options={"scene": task.scene()})
+            assert not any(hidden(env, [{"object": p.object, "local": list(p.local)} for p in task.designated]))
+        scenes.append({json.dumps(t.objects, sort_keys=True) for t in suite.tasks})
+    assert not scenes[0] & scenes[1]

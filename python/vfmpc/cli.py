@@ -33,6 +33,7 @@ SUBCOMMANDS = {
     "train": ("vfmpc.model.train", "train the CDNA video prediction model"),
     "model-eval": ("vfmpc.eval.model_eval", "PSNR/SSIM of model predictions vs copy-last-frame; --tasks: designated-pixel motion"),
     "eval": ("vfmpc.eval.harness", "closed-loop evaluation of visual MPC and baselines"),
+    "track-eval": ("vfmpc.eval.track_eval", "tracking benchmark: pixel trackers against ground truth along pushes"),
     "demo": ("vfmpc.demo", "the default evaluation suite with the shipped checkpoint"),
     "serve": ("vfmpc.serve.cli", "a local web page: click a pixel and its goal, watch the robot plan and push"),
 }

@@ -4,30 +4,54 @@ Pixels are float64 ``[P, 2]`` (row, col) at the *task* resolution (the model's i
 with pixel centres on integer coordinates, the convention of ``PushEnv.project`` and of the
 planner's one-hot pixel distributions.
 
-``FlowTracker`` follows the designated pixels with OpenCV's DIS dense optical flow. Chaining
-frame-to-frame flow drifts (a prototype drifted 1–3 px, worst 8 px, over eight pushes on 64×64
-frames), so each update
+``FlowTracker`` (``make_tracker("flow")``, the default everywhere) follows each designated
+point by registering the object face under it to the *first* frame, so no error accumulates
+from step to step. It uses only the camera images (read at ``size``, 256 by default: sub-pixel
+accuracy at the task's 64×64 comes from the finer image) and the points' first-frame pixels:
 
-1. reads the camera at ``size`` (higher than the model's 64×64: sub-pixel accuracy at the task
-   resolution comes from the finer image),
-2. takes the median of the flow over a small window around each point, keeping only window
-   samples whose forward–backward flow round trip closes (occlusion by the pusher and flow
-   at object boundaries fail that check),
-3. re-registers each point against the *first* frame with a direct first-to-current flow,
-   warm-started from the previous first-to-previous flow composed with the latest step, so
-   errors do not accumulate; the chained estimate is the fallback when the direct one fails
-   its own consistency check or disagrees with the chain by more than ``gate`` pixels.
+1. **The face.** In the first frame, the region of the point's colour connected to it (Lab
+   distance within a tolerance set from the contrast to what surrounds it, so low-contrast
+   objects get a tight one). Its template is a *face channel* — 1 at the face's colour,
+   falling linearly with the colour distance — over the face and a ring around it: the
+   shading of flat faces is uniform, so the face's outline is what registers it.
+2. **Each update**, around the last estimate moved by the last step's motion: template
+   matching finds the face again after a fast move; OpenCV's ECC (``cv2.findTransformECC``)
+   registers the template from the prediction, the previous estimate and the match, as a
+   rigid motion in the plane of the face (see 4), then as an affine one. Pixels of colours
+   never seen around the face at first (the pusher rod passing over it) are left out where
+   the face is expected, and blobs that disagree with the template (a same-coloured object
+   come close) are left out of the rigid fits. The candidate that agrees best with the
+   template, less a cost for a far jump, wins; holding still competes at a discount, and the
+   track holds while nothing converges (the point hidden) and registers again once the face
+   is seen.
+3. **Round faces** (a cylinder's top) only translate: a uniformly coloured cylinder's turning
+   cannot be seen, so a point off its centre is lost by as much as the cylinder turns.
+4. **Foreshortening.** The camera looks obliquely at the table, so a turn of an object is no
+   rotation in the image but J·R·J⁻¹, with J the foreshortening of the table plane. J is
+   learnt per face from its affine fits once it has turned (``_foreshortening``); the rigid
+   fits are made in the plane rectified by J⁻¹.
 
-``OracleTracker`` reads the simulator's ground truth (ablation and evaluation only).
+A point on the background (no object outline within ``radius``) warns and stays where it is;
+one outside the image raises ``ValueError`` naming it. ``FlowTrackerV1`` (``"flow_v1"``,
+``vfmpc.control.tracking_v1``) is the previous, DIS-flow tracker, kept for the comparison in
+``vfmpc track-eval``; ``OracleTracker`` reads the simulator's ground truth (ablation only).
 """
 from __future__ import annotations
 
+import os
 import time
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence
 
 import cv2
 import numpy as np
+
+from vfmpc.control.frames import IDENTITY as _IDENTITY
+from vfmpc.control.frames import apply_affine as _apply
+from vfmpc.control.frames import check_rgb as _check_rgb
+from vfmpc.control.frames import compose_affine as _compose
+from vfmpc.control.frames import rescale_pixels
 
 __all__ = [
     "TRACKERS",
@@ -41,31 +65,12 @@ __all__ = [
     "make_tracker",
 ]
 
-_DIS_PRESETS = {
-    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
-    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
-    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
-}
-
-
 @dataclass(frozen=True)
 class DesignatedPoint:
     """A point fixed to object ``object`` at ``local`` (x, y) metres in the object's frame."""
 
     object: int
     local: tuple[float, float]
-
-
-def rescale_pixels(pixels: np.ndarray, from_size: int, to_size: int) -> np.ndarray:
-    """Convert (row, col) pixel coordinates between square resolutions of the same camera.
-
-    With pixel centres on integers, pixel ``i`` covers ``[i - 0.5, i + 0.5)``, so the
-    continuous image coordinate is ``p + 0.5`` and scales by ``to_size / from_size``.
-    """
-    pixels = np.asarray(pixels, dtype=np.float64)
-    if from_size == to_size:
-        return pixels.copy()
-    return (pixels + 0.5) * (to_size / from_size) - 0.5
 
 
 def ground_truth_pixels(env: Any, points: Sequence[DesignatedPoint], size: int | None = None) -> np.ndarray:
@@ -117,374 +122,491 @@ class OracleTracker:
         return self.pixels.copy()
 
 
-def _check_rgb(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"frame: expected uint8 [h, w, 3], got {image.dtype} {image.shape}")
-    return image
+# Settings of FlowTracker that are not parameters (chosen on the track_tune suite).
+_ECC_ITERATIONS = 50
+_ECC_BLUR = 5  # px of OpenCV's ECC pre-smoothing: the basin of a registration
+_MATCH_PRIOR = 0.002  # template-match score lost per (task px)^2 away from the prediction
+_MIN_VISIBLE = 0.15  # least share of the template a registration must see
+_HOLD_DISCOUNT = 0.1  # how much worse than the unmoved template a far move may agree
+_REFINE_GAIN = 0.002  # agreement an affine refinement must add to replace the rigid fit
+_REFINE_MOVE = 0.5  # task px it may move a point at most
+_LEARN_TURN = 8.0  # degrees a face must have turned before its foreshortening is read off
+_LEARN_SCORE = 0.8  # agreement of an affine fit that the foreshortening is learnt from
+_PALETTE_BIN = 8  # RGB levels per palette bin
 
 
-def _sample(field: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a ``[h, w, c]`` field at fractional (x, y) points ``[N, 2]``."""
-    n = len(points)
-    width = 256  # remap maps must stay below 32767 rows: sample in rows of 256
-    padded = np.zeros((-(-n // width) * width, 2), np.float32)
-    padded[:n] = points
-    xy = padded.reshape(-1, width, 2)
-    out = cv2.remap(field, xy[..., 0], xy[..., 1], interpolation=cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(len(padded), -1)[:n]
+def _size_opencv_pool() -> None:
+    """OpenCV's own thread pool follows ``VFMPC_THREADS`` like the Rust pool and torch, so
+    with ``VFMPC_THREADS=1`` tracking takes one core beside the model."""
+    raw = os.environ.get("VFMPC_THREADS")
+    if raw and raw.isdigit() and int(raw) >= 1:
+        cv2.setNumThreads(int(raw))
 
 
-def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """A 2x3 affine transform applied to (x, y) points ``[N, 2]``."""
-    return points @ transform[:, :2].T + transform[:, 2]
+def _inverse(transform: np.ndarray) -> np.ndarray:
+    return cv2.invertAffineTransform(np.asarray(transform, np.float64))
 
 
-def _compose(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """2x3 transform of ``outer(inner(x))``."""
-    a = np.vstack([outer, [0.0, 0.0, 1.0]]) @ np.vstack([inner, [0.0, 0.0, 1.0]])
-    return a[:2]
+def _lab(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(rgb.astype(np.float32) * (1.0 / 255.0), cv2.COLOR_RGB2Lab)
 
 
-def _procrustes(source: np.ndarray, target: np.ndarray, rotate: bool) -> np.ndarray:
-    """Least-squares rigid transform (2x3) taking ``source`` to ``target`` points."""
-    cs, ct = source.mean(0), target.mean(0)
-    if rotate:
-        h = (source - cs).T @ (target - ct)
-        angle = np.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
-    else:
-        angle = 0.0
-    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
-    return np.hstack([rot, (ct - rot @ cs)[:, None]])
+def _face_channel(lab: np.ndarray, seed: np.ndarray, scale: float) -> np.ndarray:
+    """float32 in [0, 1]: 1 at the face's colour, falling linearly with the Lab distance
+    from it to 0 at ``scale``."""
+    distance = np.sqrt(np.sum((lab - seed) ** 2, axis=2))
+    return np.clip(1.0 - distance / scale, 0.0, 1.0).astype(np.float32)
 
 
-_IDENTITY = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+def _palette(rgb: np.ndarray) -> np.ndarray:
+    """bool [32, 32, 32]: the RGB colours of ``rgb`` as occupied bins, each grown by a bin."""
+    bins = 256 // _PALETTE_BIN
+    table = np.zeros((bins + 2,) * 3, bool)
+    q = rgb.reshape(-1, 3) // _PALETTE_BIN + 1
+    table[q[:, 0], q[:, 1], q[:, 2]] = True
+    grown = np.zeros_like(table)
+    for dr in (-1, 0, 1):
+        for dg in (-1, 0, 1):
+            for db in (-1, 0, 1):
+                grown[1:-1, 1:-1, 1:-1] |= table[1 + dr:bins + 1 + dr, 1 + dg:bins + 1 + dg, 1 + db:bins + 1 + db]
+    return grown[1:-1, 1:-1, 1:-1]
+
+
+def _known(palette: np.ndarray, rgb: np.ndarray, width: int) -> np.ndarray:
+    """bool [h, w]: False on occluders (the rod, an object that came close): blobs at least
+    ``width`` pixels across of colours not seen around the face at first (thinner runs are
+    the blends along edges that moved)."""
+    q = rgb // _PALETTE_BIN
+    new = (~palette[q[..., 0], q[..., 1], q[..., 2]]).astype(np.uint8)
+    return cv2.morphologyEx(new, cv2.MORPH_OPEN, np.ones((width, width), np.uint8)) == 0
+
+
+def _angle(linear: np.ndarray) -> float:
+    """The turn (degrees) of the rotation nearest to a 2x2 matrix."""
+    return float(np.degrees(np.arctan2(linear[1, 0] - linear[0, 1], linear[0, 0] + linear[1, 1])))
+
+
+def _corners(shape: tuple[int, int]) -> np.ndarray:
+    h, w = shape
+    return np.array([[0, 0], [w, 0], [0, h], [w, h]], np.float64)
+
+
+def _foreshortening(linear: np.ndarray, min_turn: float) -> np.ndarray | None:
+    """The 2x2 J (symmetric, largest singular value 1) with ``linear`` ∝ J R(θ) J⁻¹: how the
+    camera foreshortens the plane of a face, read off the face's affine motion once it has
+    turned by at least ``min_turn`` degrees; None when ``linear`` is no such turn."""
+    det = float(np.linalg.det(linear))
+    if det <= 0:
+        return None
+    values, vectors = np.linalg.eig(linear / np.sqrt(det))
+    if abs(values[0].imag) < np.sin(np.radians(min_turn)):
+        return None
+    # In the basis (Re v, Im v) of an eigenvector v the motion is a rotation.
+    basis = np.column_stack([vectors[:, 0].real, vectors[:, 0].imag])
+    u, s, _ = np.linalg.svd(basis)
+    if s[1] < 0.3 * s[0]:
+        return None
+    return u @ np.diag([1.0, s[1] / s[0]]) @ u.T
 
 
 @dataclass
-class _Support:
-    """The pixels that move with one designated point (first-frame (x, y) coordinates)."""
+class _Face:
+    """The object face under one or more designated points, and its first-frame template."""
 
-    points: np.ndarray  # [N, 2] float32 (x, y) at tracker resolution
-    colours: np.ndarray  # [N, 3] Lab colour of each point in the first frame (diagnostics)
-    anchor: np.ndarray  # [2] (x, y) of the designated point in the first frame
-    transform: np.ndarray  # 2x3 first frame -> latest frame
-    segmented: bool  # a colour segment (True) or a plain window (False)
-    seed: np.ndarray  # [3] Lab colour of the segment
-    ring: np.ndarray  # [R, 2] (x, y) just outside the segment: must not have its colour
+    anchors: list[int]  # the designated points it carries
+    seed: np.ndarray  # [3] Lab colour of the face
+    scale: float  # Lab distance at which the face channel reaches 0
+    template: np.ndarray  # float32 [h, w]: the face channel around the face, first frame
+    origin: np.ndarray  # (x, y) of the template's top-left pixel in the first frame
+    support: np.ndarray  # uint8 [h, w]: the face and a ring around it
+    mask: np.ndarray  # bool [size, size]: the face in the first frame
+    background: bool  # no object outline around the point: held still
+    round: bool  # an elliptic face (a cylinder's top): its turning cannot be seen
+    palette: np.ndarray  # bool [32, 32, 32]: the colours around the face at first
+    warp: np.ndarray = field(default_factory=lambda: _IDENTITY.copy())  # first frame -> now
+    step: np.ndarray = field(default_factory=lambda: _IDENTITY.copy())  # the last step's motion
+    shape: np.ndarray = field(default_factory=lambda: np.eye(2))  # foreshortening J, learnt
+    shapes: list = field(default_factory=list)  # its estimates so far
 
 
 class FlowTracker:
-    """DIS dense optical flow tracking of designated pixels (see the module docstring).
-
-    Each designated point is carried by a *support*: the pixels of the same colour connected
-    to it in the first frame (its object's visible surface; a small window when no such
-    segment exists). Every update moves the support with DIS flow, keeps the samples whose
-    forward–backward round trip closes and whose colour still matches the first frame
-    (occlusion by the pusher fails that), fits a similarity transform to them with RANSAC,
-    and maps the designated point through it. Uniformly coloured objects have no texture for
-    the flow inside them, so only a rigid fit over the whole support (its boundary carries the
-    information) tracks them without bias. Drift is removed by re-registering every frame
-    against the first one: the current frame is warped back by the current estimate, and the
-    residual DIS flow from the first frame refines the transform.
+    """Designated-pixel tracking by registration of each point's object face to the first
+    frame (see the module docstring); the default tracker of ``visual_mpc``, ``servo`` and
+    of ``vfmpc eval``'s measurement.
 
     Parameters
     ----------
     image_size: the task resolution the pixels are expressed in.
-    size: the camera resolution the flow runs at (``None``: the observation image itself).
-    preset: DIS preset, ``"ultrafast"``, ``"fast"`` or ``"medium"``.
-    radius: largest distance of a support pixel from its point, in task pixels (large
-        enough for a whole object face: a face cut short has a false boundary).
-    colour_tolerance: Lab distance for "the same colour" (segmentation and occlusion test).
-    fb_threshold: forward–backward round-trip error, in task pixels, above which a flow
-        sample is rejected.
-    reregister: refine against the first frame every update (removes accumulated drift).
-    gate: largest disagreement, in task pixels, between the re-registered and the chained
-        estimate for which the re-registered one is trusted.
+    size: the camera resolution tracking runs at (``None``: the observation image itself).
+    radius: the largest distance, in task pixels, of a face pixel from its point; a
+        same-coloured region reaching further round it is the background.
+    colour_tolerance: the largest Lab distance within which a pixel has the face's colour
+        (the tolerance used is 0.4 times the contrast to the face's surroundings, if less).
+    margin: width of the ring around the face, in task pixels, that the template holds.
+    search: task pixels around the prediction searched by template matching each update.
+    occlusion: face-channel difference above which a pixel disagrees with the template.
+    jump_cost: agreement lost per (task px)² a candidate lies from both the prediction and
+        the previous estimate.
+    max_turn: the largest turn, in degrees per update, taken as real.
+    refine: try an affine refinement after the rigid fit (and learn the foreshortening).
+    learn_shape: learn each face's foreshortening from its affine motion.
     """
 
     def __init__(
         self,
         image_size: int,
         size: int | None = 256,
-        preset: str = "medium",
-        radius: float = 24.0,
-        colour_tolerance: float = 14.0,
-        fb_threshold: float = 0.25,
-        reregister: bool = True,
-        gate: float = 2.0,
+        radius: float = 16.0,
+        colour_tolerance: float = 8.0,
+        margin: float = 1.5,
+        search: float = 5.0,
+        occlusion: float = 0.5,
+        jump_cost: float = 0.02,
+        max_turn: float = 35.0,
+        refine: bool = True,
+        learn_shape: bool = True,
     ):
-        if preset not in _DIS_PRESETS:
-            raise ValueError(f"preset: expected one of {sorted(_DIS_PRESETS)}, got {preset!r}")
-        if size is not None and (not isinstance(size, (int, np.integer)) or size < 16):
+        if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 8:
+            raise ValueError(f"image_size: expected an int >= 8, got {image_size!r}")
+        if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 16):
             raise ValueError(f"size: expected an int >= 16 or None, got {size!r}")
-        for name, value in (("radius", radius), ("colour_tolerance", colour_tolerance),
-                            ("fb_threshold", fb_threshold), ("gate", gate)):
-            if not np.isfinite(value) or value <= 0:
+        for name, value in (("radius", radius), ("colour_tolerance", colour_tolerance), ("margin", margin),
+                            ("search", search), ("occlusion", occlusion), ("max_turn", max_turn)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
                 raise ValueError(f"{name}: expected a positive number, got {value!r}")
+        if isinstance(jump_cost, bool) or not isinstance(jump_cost, (int, float)) or not jump_cost >= 0:
+            raise ValueError(f"jump_cost: expected a number >= 0, got {jump_cost!r}")
         self.image_size = int(image_size)
         self.size = int(size) if size is not None else self.image_size
         self.scale = self.size / self.image_size
         self.radius = float(radius)
         self.colour_tolerance = float(colour_tolerance)
-        self.fb_threshold = float(fb_threshold)
-        self.reregister = bool(reregister)
-        self.gate = float(gate)
-        self.preset = preset
-        self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
-        self._rng = np.random.default_rng(0)
+        self.margin = float(margin)
+        self.search = float(search)
+        self.occlusion = float(occlusion)
+        self.jump_cost = float(jump_cost)
+        self.max_turn = float(max_turn)
+        self.refine = bool(refine)
+        self.learn_shape = bool(learn_shape)
         self.pixels = np.zeros((0, 2))
         self.last_update_s = 0.0
-        self.used_direct: list[bool] = []
+        self._faces: list[_Face] = []
+        self._anchors = np.zeros((0, 2))
+        _size_opencv_pool()
 
     # -- frames -----------------------------------------------------------------------------
     def capture(self, env: Any, obs: dict) -> np.ndarray:
-        """The RGB frame to track on (reads the camera at ``size`` when it differs)."""
+        """The RGB frame to track on: the observation, or the camera read at ``size`` (from
+        ``env``, or the env under its Gymnasium wrappers)."""
         from vfmpc.sim.points import push_env
 
         if self.size == self.image_size:
             return _check_rgb(obs["image"])
         return _check_rgb(push_env(env).render_camera(self.size))
 
-    def _prepare(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _prepare(self, frame: np.ndarray) -> np.ndarray:
         frame = _check_rgb(frame)
         if frame.shape[:2] != (self.size, self.size):
             raise ValueError(f"frame: expected {self.size}x{self.size}, got {frame.shape[:2]}")
-        gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
-        lab = cv2.cvtColor(frame.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-        return gray, lab
+        return frame
 
     def reset(self, env: Any, obs: dict, pixels: np.ndarray) -> None:
         self.reset_frame(self.capture(env, obs), pixels)
 
     def reset_frame(self, frame: np.ndarray, pixels: np.ndarray) -> None:
-        """Start tracking ``pixels`` (task resolution) on the RGB frame ``frame``."""
+        """Start tracking ``pixels`` (task resolution) on the RGB frame ``frame``.
+
+        A pixel outside the image raises ``ValueError`` naming it; a pixel on the background
+        (no object outline within ``radius``) warns and is tracked as background: it stays
+        where it is."""
         pixels = np.asarray(pixels, dtype=np.float64)
         if pixels.ndim != 2 or pixels.shape[1] != 2 or not np.all(np.isfinite(pixels)):
             raise ValueError(f"pixels: expected finite float [P, 2], got shape {pixels.shape}")
-        gray, lab = self._prepare(frame)
+        outside = np.flatnonzero(np.any((pixels < -0.5) | (pixels > self.image_size - 0.5), axis=1))
+        if outside.size:
+            i = int(outside[0])
+            raise ValueError(f"pixels[{i}]: {pixels[i].tolist()} lies outside the "
+                             f"{self.image_size}x{self.image_size} image")
+        rgb = self._prepare(frame)
+        lab = _lab(rgb)
         self.pixels = pixels.copy()
-        self._rng = np.random.default_rng(0)  # RANSAC draws: the same frames give the same track
-        self._first, self._first_lab = gray, lab
-        self._prev = gray
-        anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
-        self._supports = [self._segment(lab, a) for a in anchors]
-        self.used_direct = []
+        self._anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
+        self._faces = []
+        for i, anchor in enumerate(self._anchors):
+            shared = next((f for f in self._faces if not f.background and f.mask[self._pixel(anchor)]), None)
+            if shared is not None:  # a second point on a face already followed moves with it
+                shared.anchors.append(i)
+                continue
+            face = self._face(rgb, lab, anchor, i)
+            if face.background:
+                warnings.warn(f"pixels[{i}]: {pixels[i].tolist()} lies on the background (no object outline "
+                              "around it): it is tracked as background and stays where it is", stacklevel=2)
+            self._faces.append(face)
 
-    def _segment(self, lab: np.ndarray, anchor: np.ndarray) -> _Support:
-        """The same-coloured pixels connected to ``anchor`` within ``radius``."""
-        radius = self.radius * self.scale
-        ys, xs = np.mgrid[0 : self.size, 0 : self.size]
-        near = (xs - anchor[0]) ** 2 + (ys - anchor[1]) ** 2 <= radius**2
-        offsets = np.array([[dx, dy] for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.float64) * max(1.0, self.scale / 2)
-        seed = np.median(_sample(lab, anchor[None] + offsets), axis=0)
-        similar = (self._colour_map(lab, seed) >= 1.0) & near
+    def _pixel(self, anchor: np.ndarray) -> tuple[int, int]:
+        """(row, col) of the render pixel under an (x, y) anchor."""
+        return (int(np.clip(round(anchor[1]), 0, self.size - 1)), int(np.clip(round(anchor[0]), 0, self.size - 1)))
+
+    @staticmethod
+    def _component(distance: np.ndarray, near: np.ndarray, anchor_disk: np.ndarray, tolerance: float) -> np.ndarray:
+        """The region of the anchor's colour (within ``tolerance``) connected to the anchor."""
+        similar = (distance <= tolerance) & near
         _, labels = cv2.connectedComponents(similar.astype(np.uint8), connectivity=4)
-        # The component that covers most of a small disk around the anchor (robust to the
-        # anchor lying on a shading edge).
-        disk = (xs - anchor[0]) ** 2 + (ys - anchor[1]) ** 2 <= (1.5 * self.scale) ** 2
-        counts = np.bincount(labels[disk & (labels > 0)], minlength=labels.max() + 1)
-        label = int(np.argmax(counts)) if counts.size and counts.max() > 0 else 0
-        mask = (labels == label) & (label > 0)
-        segmented = int(mask.sum()) >= 12
-        if not segmented:  # no coloured surface here: a small window moves with the point
-            window = max(1.0, 1.5 * self.scale)
-            mask = (np.abs(xs - anchor[0]) <= window) & (np.abs(ys - anchor[1]) <= window)
-        # Inside samples keep a pixel's distance from the boundary and the ring starts a
-        # pixel outside it, so the blurred edge pulls neither way.
-        core = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 if segmented else mask
-        if core.sum() < 12:
-            core = mask
-        points = np.column_stack([xs[core], ys[core]]).astype(np.float32)
-        if len(points) > 400:  # a regular subsample is as good for the fit and cheaper
-            points = points[:: int(np.ceil(len(points) / 400))]
-        band = max(2, int(round(self.scale)))
-        grown = cv2.dilate(mask.astype(np.uint8), np.ones((2 * band + 1, 2 * band + 1), np.uint8))
-        gap = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8))
-        ring_mask = (grown > 0) & (gap == 0) & ~similar
-        ring = np.column_stack([xs[ring_mask], ys[ring_mask]]).astype(np.float32)
-        if len(ring) > 400:
-            ring = ring[:: int(np.ceil(len(ring) / 400))]
-        return _Support(points, _sample(lab, points), anchor.astype(np.float64), _IDENTITY.copy(), segmented,
-                        seed.astype(np.float32), ring)
+        counts = np.bincount(labels[anchor_disk & (labels > 0)], minlength=labels.max() + 1)
+        if counts.size == 0 or counts.max() == 0:
+            return np.zeros_like(similar)
+        return labels == int(np.argmax(counts))
+
+    def _face(self, rgb: np.ndarray, lab: np.ndarray, anchor: np.ndarray, index: int) -> _Face:
+        """The face under ``anchor`` (the same-coloured region around it) and its template."""
+        size, scale = self.size, self.scale
+        radius = self.radius * scale
+        ys, xs = np.mgrid[0:size, 0:size]
+        from_anchor = np.hypot(xs - anchor[0], ys - anchor[1])
+        near = from_anchor <= radius
+        anchor_disk = from_anchor <= max(1.0, 0.75 * scale)
+        r, c = self._pixel(anchor)
+        k = max(1, int(round(scale / 4)))
+        seed = np.median(lab[max(r - k, 0): r + k + 1, max(c - k, 0): c + k + 1].reshape(-1, 3), axis=0)
+        distance = np.sqrt(np.sum((lab - seed) ** 2, axis=2))
+        # A face at a tight tolerance shows the colours around it; the tolerance used is a
+        # share of the nearest of them, so a low-contrast object gets a tight one.
+        face = self._component(distance, near, anchor_disk, min(2.0, self.colour_tolerance))
+        blend = max(1, int(round(scale / 2)))
+        outer = cv2.dilate(face.astype(np.uint8), np.ones((2 * blend + 1 + 2 * int(scale),) * 2, np.uint8)) > 0
+        inner = cv2.dilate(face.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
+        around = distance[outer & ~inner & near]
+        contrast = float(np.percentile(around, 10)) if around.size else self.colour_tolerance
+        tolerance = float(np.clip(0.4 * contrast, 1.0, self.colour_tolerance))
+        face = self._component(distance, near, anchor_disk, tolerance)
+        rim = near & (from_anchor > radius - 1.5)
+        background = bool(face[rim].mean() > 0.25) if face.any() else True
+        if face.sum() < 4:
+            face = anchor_disk
+        round_face = False
+        contours, _ = cv2.findContours(face.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        outline = max(contours, key=cv2.contourArea) if contours else None
+        if outline is not None and len(outline) >= 5:
+            ellipse = np.zeros(face.shape, np.uint8)
+            cv2.ellipse(ellipse, cv2.fitEllipse(outline), 1, -1)
+            union = np.logical_or(ellipse > 0, face).sum()
+            round_face = bool(np.logical_and(ellipse > 0, face).sum() >= 0.93 * max(union, 1))
+        band = max(1, int(round(self.margin * scale)))
+        support = cv2.dilate(face.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * band + 1,) * 2))
+        ys_s, xs_s = np.nonzero(support)
+        x0, x1 = max(xs_s.min() - 2, 0), min(xs_s.max() + 3, size)
+        y0, y1 = max(ys_s.min() - 2, 0), min(ys_s.max() + 3, size)
+        channel_scale = max(contrast, 2.0 * tolerance)
+        template = _face_channel(lab[y0:y1, x0:x1], seed, channel_scale)
+        return _Face([index], seed.astype(np.float32), channel_scale, template, np.array([x0, y0], np.float64),
+                     np.ascontiguousarray(support[y0:y1, x0:x1]), face, background, round_face,
+                     _palette(rgb[y0:y1, x0:x1]))
 
     # -- tracking ---------------------------------------------------------------------------
-    def _fit(
-        self,
-        support: _Support,
-        source: np.ndarray,
-        forward: np.ndarray,
-        backward: np.ndarray,
-        origin: np.ndarray,
-        colour: np.ndarray,
-    ) -> tuple[np.ndarray | None, float]:
-        """Rigid transform taking ``source`` points to where the flow (computed on a crop
-        whose top-left corner is ``origin``) sends them, over the consistent samples;
-        returns (2x3 or None, share of samples used)."""
-        moved = source + _sample(forward, source - origin)
-        keep = _sample(colour, moved)[:, 0] > 0.5
-        back = moved + _sample(backward, moved - origin)
-        keep &= np.linalg.norm(back - source, axis=1) <= self.fb_threshold * self.scale
-        if keep.sum() < 3:
-            return None, float(keep.mean())
-        transform, inliers = self._rigid(source[keep], moved[keep], support.segmented)
-        return transform, inliers / len(source)
-
-    def _colour_map(self, lab: np.ndarray, seed: np.ndarray) -> np.ndarray:
-        """float32 [h, w] in [0, 1]: 1 up to ``colour_tolerance`` (Lab) from ``seed``, 0 from
-        1.5 times it, so an adjacent face of the same object (the same hue, other shading)
-        does not count as the segment's colour."""
-        distance = np.linalg.norm(lab - seed, axis=2)
-        return np.clip(3.0 - 2.0 * distance / self.colour_tolerance, 0.0, 1.0).astype(np.float32)
-
-    def _likelihood(self, colour: np.ndarray) -> np.ndarray:
-        """The colour map slightly blurred, so alignment scores vary smoothly below a pixel."""
-        return cv2.GaussianBlur(colour, (0, 0), max(0.5, 0.35 * self.scale))
-
-    def _adapt_seed(self, support: _Support, transform: np.ndarray, lab: np.ndarray) -> None:
-        """Follow slow changes of the face's colour (it turns under the lights): move the
-        seed halfway to the median colour where the predicted face lies, over the samples
-        still close to the seed."""
-        now = _sample(lab, _apply(transform, support.points))
-        close = np.linalg.norm(now - support.seed, axis=1) <= 2.0 * self.colour_tolerance
-        if close.mean() >= 0.3:
-            support.seed = (0.5 * support.seed + 0.5 * np.median(now[close], axis=0)).astype(np.float32)
-
-    def _align(self, support: _Support, guesses: list[np.ndarray], like: np.ndarray) -> np.ndarray:
-        """Re-register the first frame's segment in the current frame: the rigid transform,
-        searched coarse to fine around ``guesses``, under which the segment's pixels have
-        its colour and the ring just outside it does not. Matching the first frame's
-        silhouette leaves no drift to accumulate; the pusher rod hiding part of the object
-        lowers every candidate's score alike, and the visible boundary still decides."""
-        inside, ring = support.points.astype(np.float64), support.ring.astype(np.float64)
-        w_in = 1.0 / max(len(inside), 1)
-        w_ring = 1.0 / max(len(ring), 1)
-
-        def scores(candidates: np.ndarray) -> np.ndarray:
-            # candidates [K, 3]: (angle, tx, ty), a rotation about the anchor's position under
-            # ``base`` followed by a translation.
-            cos = np.cos(candidates[:, 0]).astype(np.float32)[:, None]
-            sin = np.sin(candidates[:, 0]).astype(np.float32)[:, None]
-            total = np.zeros(len(candidates))
-            for rel, weight in ((rel_in, w_in), (rel_ring, -w_ring)):
-                if rel.shape[0] == 0:
-                    continue
-                moved = np.empty((len(candidates), rel.shape[0], 2), np.float32)
-                moved[..., 0] = cos * rel[:, 0] - sin * rel[:, 1] + (pivot[0] + candidates[:, 1:2])
-                moved[..., 1] = sin * rel[:, 0] + cos * rel[:, 1] + (pivot[1] + candidates[:, 2:3])
-                values = _sample(like, moved.reshape(-1, 2)).reshape(len(candidates), -1)
-                total += weight * values.sum(1)
-            return total
-
-        def transform_of(c: np.ndarray) -> np.ndarray:
-            cos, sin = np.cos(c[0]), np.sin(c[0])
-            rot = np.array([[cos, -sin], [sin, cos]])
-            delta = np.hstack([rot, (pivot - rot @ pivot + c[1:])[:, None]])
-            return _compose(delta, base)
-
-        best_transform, best_score = None, -np.inf
-        kept: list[np.ndarray] = []
-        for guess in guesses:  # a second guess only when it is not the first one again
-            if all(np.abs(_apply(guess, inside[:1]) - _apply(k, inside[:1])).max() > 0.5 for k in kept):
-                kept.append(guess)
-        for guess in kept:
-            base = guess
-            pivot = _apply(base, support.anchor[None])[0].astype(np.float32)
-            rel_in = (_apply(base, inside) - pivot).astype(np.float32)
-            rel_ring = (_apply(base, ring) - pivot).astype(np.float32)
-            centre = np.zeros(3)
-            for step, span, angle_step, angle_span in ((2.0, 3, 0.04, 2), (0.5, 2, 0.015, 1), (0.125, 2, 0.005, 1)):
-                offsets = np.arange(-span, span + 1) * step * self.scale / 4.0
-                angles = np.arange(-angle_span, angle_span + 1) * angle_step
-                grid = np.array(np.meshgrid(angles, offsets, offsets, indexing="ij")).reshape(3, -1).T
-                candidates = centre + grid
-                # On a plateau of equal fits (a face sliding along itself) keep the move
-                # closest to the flow's prediction.
-                values = scores(candidates) - 1e-4 * np.linalg.norm(candidates[:, 1:], axis=1) / self.scale
-                centre = candidates[int(np.argmax(values))]
-                score = float(values.max())
-            if score > best_score:
-                best_score, best_transform = score, transform_of(centre)
-        return best_transform
-
-    def _rigid(self, source: np.ndarray, target: np.ndarray, rotate: bool) -> tuple[np.ndarray, int]:
-        """RANSAC fit of a rigid image motion (rotation + translation; no scale, which lets a
-        partly occluded support collapse) ``source -> target``; a pure translation when
-        ``rotate`` is False. Returns the 2x3 transform and the inlier count."""
-        source = source.astype(np.float64)
-        target = target.astype(np.float64)
-        threshold = 0.5 * self.scale
-        n = len(source)
-        if rotate and n >= 2:
-            pairs = self._rng.integers(0, n, size=(64, 2))
-            ds, dt = source[pairs[:, 1]] - source[pairs[:, 0]], target[pairs[:, 1]] - target[pairs[:, 0]]
-            angles = np.arctan2(dt[:, 1], dt[:, 0]) - np.arctan2(ds[:, 1], ds[:, 0])
-            angles[np.linalg.norm(ds, axis=1) < 2.0] = 0.0  # too close to define a rotation
-        else:
-            pairs = self._rng.integers(0, n, size=(min(n, 64), 1))
-            angles = np.zeros(len(pairs))
-        cos, sin = np.cos(angles), np.sin(angles)
-        rot = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)  # [R, 2, 2]
-        anchor_s, anchor_t = source[pairs[:, 0]], target[pairs[:, 0]]
-        shift = anchor_t - np.einsum("rij,rj->ri", rot, anchor_s)
-        predicted = np.einsum("rij,nj->rni", rot, source) + shift[:, None]
-        inliers = np.linalg.norm(predicted - target[None], axis=2) <= threshold
-        best = int(np.argmax(inliers.sum(1)))
-        keep = inliers[best]
-        if keep.sum() < 2:
-            return None, 0
-        for _ in range(2):  # least-squares refit on the inliers (Kabsch in 2-D), then re-select
-            transform = _procrustes(source[keep], target[keep], rotate)
-            residual = np.linalg.norm(_apply(transform, source) - target, axis=1)
-            keep = residual <= threshold
-            if keep.sum() < 2:
-                return None, 0
-        return _procrustes(source[keep], target[keep], rotate), int(keep.sum())
-
     def update(self, frame: np.ndarray) -> np.ndarray:
         """Advance the track to RGB frame ``frame``; returns the new pixels (task resolution)."""
         start = time.perf_counter()
-        gray, lab = self._prepare(frame)
-        # The flow is only read near the supports: solve it on a crop around them (with room
-        # for several steps of motion), which costs a fraction of the full frame.
-        placed = np.concatenate([_apply(sp.transform, sp.points) for sp in self._supports])
-        margin = 10.0 * self.scale
-        lo = np.clip(np.floor(placed.min(0) - margin), 0, self.size - 32).astype(int)
-        hi = np.clip(np.ceil(placed.max(0) + margin), lo + 32, self.size).astype(int)
-        origin = lo.astype(np.float64)
-        crop = (slice(lo[1], hi[1]), slice(lo[0], hi[0]))
-        before, after = np.ascontiguousarray(self._prev[crop]), np.ascontiguousarray(gray[crop])
-        forward = self._dis.calc(before, after, None)
-        backward = self._dis.calc(after, before, None)
-        all_direct = True
-        pixels = np.empty((len(self._supports), 2))
-        for i, support in enumerate(self._supports):
-            current = _apply(support.transform, support.points)
-            step, _ = self._fit(support, current, forward, backward, origin, self._colour_map(lab, support.seed))
-            chained = support.transform if step is None else _compose(step, support.transform)
-            chosen = chained
-            if self.reregister and support.segmented:
-                self._adapt_seed(support, chained, lab)
-                like = self._likelihood(self._colour_map(lab, support.seed))
-                chosen = self._align(support, [chained, support.transform], like)
-            all_direct &= chosen is not chained
-            support.transform = chosen
-            pixels[i] = _apply(chosen, support.anchor[None])[0, ::-1]
-        self.used_direct.append(bool(all_direct))
-        self._prev = gray
+        frame = self._prepare(frame)
+        pixels = np.empty((len(self._anchors), 2))
+        for face in self._faces:
+            if not face.background:
+                self._follow(face, frame)
+            pixels[face.anchors] = _apply(face.warp, self._anchors[face.anchors])[:, ::-1]
         self.pixels = rescale_pixels(pixels, self.size, self.image_size)
         self.last_update_s = time.perf_counter() - start
         return self.pixels.copy()
 
+    def _region(self, face: _Face, warp: np.ndarray, pad: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Top-left and bottom-right corners of the frame region the warped template covers,
+        grown by ``pad`` pixels (None when it leaves the frame)."""
+        placed = _apply(warp, _corners(face.template.shape) + face.origin)
+        lo = np.clip(np.floor(placed.min(0) - pad), 0, self.size).astype(int)
+        hi = np.clip(np.ceil(placed.max(0) + pad + 1), 0, self.size).astype(int)
+        if np.any(hi - lo < 8):
+            return None
+        return lo, hi
 
-TRACKERS = ("flow", "oracle")
+    @staticmethod
+    def _local(face: _Face, warp: np.ndarray, lo: np.ndarray) -> np.ndarray:
+        """``warp`` (first frame -> now) as a map from template to region coordinates."""
+        local = np.asarray(warp, np.float64).copy()
+        local[:, 2] = warp[:, :2] @ face.origin + warp[:, 2] - lo
+        return local
+
+    @staticmethod
+    def _global(face: _Face, local: np.ndarray, lo: np.ndarray) -> np.ndarray:
+        out = np.asarray(local, np.float64).copy()
+        out[:, 2] = local[:, 2] - local[:, :2] @ face.origin + lo
+        return out
+
+    def _follow(self, face: _Face, frame: np.ndarray) -> None:
+        predicted = _compose(face.step, face.warp)  # the last step's motion again
+        region = self._region(face, predicted, self.search * self.scale)
+        if region is None:
+            return
+        lo, hi = region
+        crop = frame[lo[1]:hi[1], lo[0]:hi[0]]
+        channel = _face_channel(_lab(crop), face.seed, face.scale)
+        known = _known(face.palette, crop, max(3, int(round(self.scale)) + 1))
+        matched = self._match(face, channel, predicted, lo)
+        # A round face turns unseen: it only translates.
+        motion = cv2.MOTION_TRANSLATION if face.round else cv2.MOTION_EUCLIDEAN
+        starts: list[np.ndarray] = []
+        for s in (predicted, face.warp, matched):
+            if all(np.abs(s - k).max() > 1e-3 for k in starts):
+                starts.append(s)
+        # Register from each start; the result that agrees best with the template wins, less
+        # a cost for landing far from both the prediction and the previous estimate (a
+        # same-coloured object nearby can agree as well). Holding still competes at a
+        # discount; when nothing converges (the face hidden under the rod) the track holds.
+        best, best_score = None, self._agreement(face, channel, known, face.warp, lo) - _HOLD_DISCOUNT
+        anchors = self._anchors[face.anchors]
+        for s in starts:
+            refined = self._register(face, channel, known, s, lo, motion, rectify=True)
+            if refined is None or abs(_angle(_compose(refined, _inverse(face.warp))[:, :2])) > self.max_turn:
+                continue
+            jump = min(np.abs(_apply(refined - guess, anchors)).max() for guess in (predicted, face.warp)) / self.scale
+            score = self._agreement(face, channel, known, refined, lo) - self.jump_cost * jump**2
+            if score > best_score:
+                best, best_score = refined, score
+        if best is not None and self.refine and not face.round:
+            best = self._refine(face, channel, known, best, best_score, lo)
+        if best is None:
+            face.step = _IDENTITY.copy()
+        else:
+            face.step = _compose(best, _inverse(face.warp))
+            face.warp = best
+
+    def _refine(self, face: _Face, channel: np.ndarray, known: np.ndarray, rigid: np.ndarray, score: float,
+                lo: np.ndarray) -> np.ndarray:
+        """An affine registration from the rigid one: it teaches the face's foreshortening
+        and replaces the rigid fit when it agrees better without moving the points far."""
+        refined = self._register(face, channel, known, rigid, lo, cv2.MOTION_AFFINE, rectify=False)
+        if refined is None:
+            return rigid
+        singular = np.linalg.svd(refined[:, :2], compute_uv=False)
+        if not (0.5 <= singular.min() and singular.max() <= 2.0 and 0.8 <= singular.prod() <= 1.25):
+            return rigid
+        agreement = self._agreement(face, channel, known, refined, lo)
+        if self.learn_shape and agreement >= _LEARN_SCORE and agreement > score:
+            estimate = _foreshortening(refined[:, :2], _LEARN_TURN)
+            if estimate is not None:
+                face.shapes.append(estimate)
+                face.shape = np.median(np.stack(face.shapes), axis=0)
+        anchors = self._anchors[face.anchors]
+        moved = np.abs(_apply(refined, anchors) - _apply(rigid, anchors)).max()
+        if agreement > score + _REFINE_GAIN and moved <= _REFINE_MOVE * self.scale:
+            return refined
+        return rigid
+
+    def _agreement(self, face: _Face, channel: np.ndarray, known: np.ndarray, warp: np.ndarray,
+                   lo: np.ndarray) -> float:
+        """How well the region matches the template under ``warp``: the mean over the
+        template's support of 1 - |difference| / ``occlusion`` (at least 0), where an
+        occluder counts 1/2 — the same yardstick for every candidate."""
+        local = self._local(face, warp, lo)
+        h, w = face.template.shape
+        seen = cv2.warpAffine(channel, local, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        visible = cv2.warpAffine(known.astype(np.uint8), local, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_CONSTANT, borderValue=1) > 0
+        agree = np.where(visible, np.clip(1.0 - np.abs(seen - face.template) / self.occlusion, 0.0, 1.0), 0.5)
+        return float(agree[face.support > 0].mean())
+
+    def _match(self, face: _Face, channel: np.ndarray, predicted: np.ndarray, lo: np.ndarray) -> np.ndarray:
+        """Template matching of the face (under the predicted turn and shape) over the search
+        region: the best translation, mildly preferring the predicted one."""
+        local = self._local(face, predicted, lo)
+        box = _apply(local, _corners(face.template.shape))
+        shift = np.floor(box.min(0)) - 1
+        size = (int(np.ceil(box.max(0)[0] - shift[0])) + 2, int(np.ceil(box.max(0)[1] - shift[1])) + 2)
+        placed = local.copy()
+        placed[:, 2] -= shift
+        patch = cv2.warpAffine(face.template, placed, size, flags=cv2.INTER_LINEAR)
+        if patch.shape[0] >= channel.shape[0] or patch.shape[1] >= channel.shape[1] or patch.max() <= 0:
+            return predicted
+        scores = cv2.matchTemplate(channel, patch, cv2.TM_CCOEFF_NORMED)
+        ys, xs = np.mgrid[0:scores.shape[0], 0:scores.shape[1]]
+        prior = _MATCH_PRIOR / self.scale**2 * ((xs - shift[0]) ** 2 + (ys - shift[1]) ** 2)
+        best = np.unravel_index(int(np.argmax(scores - prior)), scores.shape)
+        out = predicted.copy()
+        out[:, 2] += np.array([best[1] - shift[0], best[0] - shift[1]])
+        return out
+
+    def _register(self, face: _Face, channel: np.ndarray, known: np.ndarray, start: np.ndarray, lo: np.ndarray,
+                  motion: int, rectify: bool) -> np.ndarray | None:
+        """ECC registration of the template in the region's face channel from ``start``. With
+        ``rectify``, both are first mapped through the inverse of the face's foreshortening,
+        where its motion is rigid."""
+        local = self._local(face, start, lo)
+        template, support = face.template, face.support
+        into_t = into_r = None
+        if rectify and np.abs(face.shape - np.eye(2)).max() > 1e-6:
+            inverse = np.linalg.inv(face.shape)
+            into_t, into_r = self._canvas(inverse, template.shape), self._canvas(inverse, channel.shape)
+            size_t, size_r = self._canvas_size(into_t, template.shape), self._canvas_size(into_r, channel.shape)
+            template = cv2.warpAffine(template, into_t, size_t, flags=cv2.INTER_LINEAR)
+            support = cv2.warpAffine(support, into_t, size_t, flags=cv2.INTER_NEAREST)
+            channel = cv2.warpAffine(channel, into_r, size_r, flags=cv2.INTER_LINEAR)
+            known = cv2.warpAffine(known.astype(np.uint8), into_r, size_r, flags=cv2.INTER_NEAREST) > 0
+            local = _compose(into_r, _compose(local, _inverse(into_t)))
+            if motion != cv2.MOTION_AFFINE:  # start from the nearest rigid motion
+                u, _, vt = np.linalg.svd(local[:, :2])
+                rotation = u @ vt
+                centre = np.array([template.shape[1], template.shape[0]]) / 2.0
+                local = np.hstack([rotation, (_apply(local, centre[None])[0] - rotation @ centre)[:, None]])
+        refined = self._ecc(template, support, channel, known, local, motion)
+        if refined is None:
+            return None
+        if into_t is not None:
+            refined = _compose(_inverse(into_r), _compose(refined, into_t))
+        return self._global(face, refined, lo)
+
+    @staticmethod
+    def _canvas(linear: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        """``linear`` with the translation that keeps an image of ``shape`` at (0, 0)."""
+        return np.hstack([linear, -(_corners(shape) @ linear.T).min(0)[:, None] + 1.0])
+
+    @staticmethod
+    def _canvas_size(transform: np.ndarray, shape: tuple[int, int]) -> tuple[int, int]:
+        top = np.ceil(_apply(transform, _corners(shape)).max(0)).astype(int) + 2
+        return int(top[0]), int(top[1])
+
+    def _ecc(self, template: np.ndarray, support: np.ndarray, channel: np.ndarray, known: np.ndarray,
+             local: np.ndarray, motion: int) -> np.ndarray | None:
+        """OpenCV's ECC over the template's support, leaving out occluders where the face is
+        expected and — for the rigid fits — blobs that disagree with the template (another
+        object of the face's colour come close); None when too little is seen or it fails."""
+        shape = (channel.shape[1], channel.shape[0])
+        expected = cv2.warpAffine(template, local, shape, flags=cv2.INTER_LINEAR)
+        placed = cv2.warpAffine(support, local, shape, flags=cv2.INTER_NEAREST) > 0
+        # An occluder hides the face; around the face it is "not the face", as expected.
+        placed &= known | (expected < 0.5)
+        mask = placed
+        if motion != cv2.MOTION_AFFINE:
+            # The affine fit goes without: a rigid fit's misfit along the edges would be cut.
+            disagree = ((np.abs(expected - channel) > self.occlusion) & placed).astype(np.uint8)
+            kernel = np.ones((max(3, int(round(self.scale)) + 1),) * 2, np.uint8)
+            blobs = cv2.dilate(cv2.morphologyEx(disagree, cv2.MORPH_OPEN, kernel), np.ones((3, 3), np.uint8)) > 0
+            mask = placed & ~blobs
+        if mask.sum() < _MIN_VISIBLE * max(placed.sum(), 1):
+            return None
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, _ECC_ITERATIONS, 1e-6)
+        try:
+            _, warp = cv2.findTransformECC(template, channel, local.astype(np.float32), motion, criteria,
+                                           mask.astype(np.uint8), _ECC_BLUR)
+        except cv2.error:  # it did not converge (the correlation fell, or a NaN)
+            return None
+        return warp.astype(np.float64)
+
+
+TRACKERS = ("flow", "flow_v1", "oracle")
 
 
 def check_tracker(kind: str) -> str:
     """``kind`` if it names a tracker ``make_tracker`` builds, else ValueError."""
     if kind not in TRACKERS:
-        raise ValueError(f"tracker: expected {' or '.join(TRACKERS)}, got {kind!r}")
+        raise ValueError(f"tracker: expected one of {', '.join(TRACKERS)}, got {kind!r}")
     return kind
 
 
@@ -492,12 +614,17 @@ def make_tracker(
     kind: str,
     image_size: int,
     points: Sequence[DesignatedPoint] | None = None,
-    size: int | None = 256,
     **options: Any,
 ) -> PixelTracker:
-    """``"flow"`` → ``FlowTracker``; ``"oracle"`` → ``OracleTracker`` (needs ``points``)."""
+    """``"flow"`` → ``FlowTracker`` (the default), ``"flow_v1"`` → ``FlowTrackerV1`` (the
+    previous tracker, for comparisons); ``"oracle"`` → ``OracleTracker`` (needs ``points``).
+    ``options`` go to the tracker's constructor (``size=...``, ...)."""
     if kind == "flow":
-        return FlowTracker(image_size, size=size, **options)
+        return FlowTracker(image_size, **options)
+    if kind == "flow_v1":
+        from vfmpc.control.tracking_v1 import FlowTrackerV1
+
+        return FlowTrackerV1(image_size, **options)
     if kind == "oracle":
         if points is None:
             raise ValueError("points: the oracle tracker needs the designated body points")

@@ -144,7 +144,7 @@ def run_episode(
     trace: EpisodeTrace | None = None,
 ) -> dict[str, Any]:
     """One closed-loop episode; returns the per-episode record of the report. ``tracker``
-    (``flow`` or ``oracle``; default ``config.tracker``) follows the designated pixels for a
+    (``flow``, ``flow_v1`` or ``oracle``; default ``config.tracker``) follows the designated pixels for a
     controller that uses a tracker."""
     size = suite.image_size
     obs, info = env.reset(seed=task.seed, options={"scene": task.scene()})

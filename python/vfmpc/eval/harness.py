@@ -2,7 +2,7 @@
 paper's Table I, measured from the simulator's ground truth (with the optical-flow estimate
 that the paper reported beside it).
 
-Every episode of every method is also tracked by an independent DIS ``FlowTracker`` (the
+Every episode of every method is also tracked by an independent ``FlowTracker`` (the
 "measurement" tracker), so the table shows the flow-estimated final distance and the tracking
 error against ground truth for all methods, whatever the controller itself uses.
 
@@ -23,6 +23,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from vfmpc.control.tracking import TRACKERS
 from vfmpc.errors import InputError
 from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
 from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
@@ -209,8 +210,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="visual_mpc's cost: log-probability of the pixel at its goal, or expected distance")
     parser.add_argument("--goal-sigma", type=float, default=0.0,
                         help="> 0: score a Gaussian neighbourhood of the goal (px) instead of its pixel (logprob)")
-    parser.add_argument("--tracker", choices=("flow", "oracle"), default="flow",
-                        help="how the controllers follow the designated pixels: optical flow, or the simulator")
+    parser.add_argument("--tracker", choices=TRACKERS, default="flow",
+                        help="how the controllers follow the designated pixels: the default tracker (flow), the "
+                             "previous one (flow_v1), or the simulator (oracle)")
     parser.add_argument("--track-size", type=int, default=256, help="camera resolution of the flow tracker")
     parser.add_argument("--steps", type=int, default=None, help="override every task's episode length")
     parser.add_argument("--limit", type=int, default=None, help="only the first N tasks")

@@ -46,7 +46,7 @@ def method_options(kind: str) -> tuple[str, ...]:
 class MethodSpec:
     """A method and its typed settings; ``label`` (the spec as written) names it in the
     report. ``schedule`` is used by the CEM methods, ``visual`` by ``visual_mpc``,
-    ``tracker`` (``flow`` or ``oracle``) by the methods that track the designated pixels."""
+    ``tracker`` (``flow``, ``flow_v1`` or ``oracle``) by the methods that track the designated pixels."""
 
     kind: str
     schedule: CEMSchedule = field(default_factory=CEMSchedule)
