@@ -16,8 +16,9 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    shading of flat faces is uniform, so the face's outline is what registers it.
 2. **Each update**, around the last estimate moved by the last step's motion: template
    matching finds the face again after a fast move; OpenCV's ECC (``cv2.findTransformECC``)
-   registers the template from the prediction, the previous estimate and the match, as a
-   rigid motion in the plane of the face (see 4), then as an affine one. Pixels of colours
+   registers the template from the prediction (also turned 20° either way: a fast turn), the
+   previous estimate and the match, as a rigid motion in the plane of the face (see 4), then
+   as an affine one. Pixels of colours
    never seen around the face at first (the pusher rod passing over it) are left out where
    the face is expected, and blobs that disagree with the template (a same-coloured object
    come close) are left out of the rigid fits. The candidate that agrees best with the
@@ -126,6 +127,8 @@ class OracleTracker:
 _ECC_ITERATIONS = 50
 _ECC_BLUR = 5  # px of OpenCV's ECC pre-smoothing: the basin of a registration
 _MATCH_PRIOR = 0.002  # template-match score lost per (task px)^2 away from the prediction
+_MATCH_TURNS = (0.0,)  # degrees the template is turned by for matching
+_START_TURNS = (-20.0, 20.0)  # and the prediction, for more registration starts (a fast turn)
 _MIN_VISIBLE = 0.15  # least share of the template a registration must see
 _HOLD_DISCOUNT = 0.1  # how much worse than the unmoved template a far move may agree
 _REFINE_GAIN = 0.002  # agreement an affine refinement must add to replace the rigid fit
@@ -220,6 +223,7 @@ class _Face:
     origin: np.ndarray  # (x, y) of the template's top-left pixel in the first frame
     support: np.ndarray  # uint8 [h, w]: the face and a ring around it
     mask: np.ndarray  # bool [size, size]: the face in the first frame
+    centre: np.ndarray  # (x, y) of the face's centroid in the first frame
     background: bool  # no object outline around the point: held still
     round: bool  # an elliptic face (a cylinder's top): its turning cannot be seen
     palette: np.ndarray  # bool [32, 32, 32]: the colours around the face at first
@@ -262,7 +266,7 @@ class FlowTracker:
         search: float = 5.0,
         occlusion: float = 0.5,
         jump_cost: float = 0.02,
-        max_turn: float = 35.0,
+        max_turn: float = 60.0,
         refine: bool = True,
         learn_shape: bool = True,
     ):
@@ -399,7 +403,8 @@ class FlowTracker:
         channel_scale = max(contrast, 2.0 * tolerance)
         template = _face_channel(lab[y0:y1, x0:x1], seed, channel_scale)
         return _Face([index], seed.astype(np.float32), channel_scale, template, np.array([x0, y0], np.float64),
-                     np.ascontiguousarray(support[y0:y1, x0:x1]), face, background, round_face,
+                     np.ascontiguousarray(support[y0:y1, x0:x1]), face,
+                     np.array([xs[face].mean(), ys[face].mean()], np.float64), background, round_face,
                      _palette(rgb[y0:y1, x0:x1]))
 
     # -- tracking ---------------------------------------------------------------------------
@@ -452,7 +457,8 @@ class FlowTracker:
         # A round face turns unseen: it only translates.
         motion = cv2.MOTION_TRANSLATION if face.round else cv2.MOTION_EUCLIDEAN
         starts: list[np.ndarray] = []
-        for s in (predicted, face.warp, matched):
+        turned = [] if face.round else [self._turned(face, predicted, d) for d in _START_TURNS]
+        for s in (predicted, face.warp, matched, *turned):
             if all(np.abs(s - k).max() > 1e-3 for k in starts):
                 starts.append(s)
         # Register from each start; the result that agrees best with the template wins, less
@@ -513,25 +519,39 @@ class FlowTracker:
         agree = np.where(visible, np.clip(1.0 - np.abs(seen - face.template) / self.occlusion, 0.0, 1.0), 0.5)
         return float(agree[face.support > 0].mean())
 
+    def _turned(self, face: _Face, warp: np.ndarray, degrees: float) -> np.ndarray:
+        """``warp`` followed by a turn of the face by ``degrees`` about its centre (in its
+        plane: J R J⁻¹ with the face's foreshortening J)."""
+        c, s = np.cos(np.radians(degrees)), np.sin(np.radians(degrees))
+        linear = face.shape @ np.array([[c, -s], [s, c]]) @ np.linalg.inv(face.shape)
+        centre = _apply(warp, face.centre[None])[0]
+        return _compose(np.hstack([linear, (centre - linear @ centre)[:, None]]), warp)
+
     def _match(self, face: _Face, channel: np.ndarray, predicted: np.ndarray, lo: np.ndarray) -> np.ndarray:
-        """Template matching of the face (under the predicted turn and shape) over the search
-        region: the best translation, mildly preferring the predicted one."""
-        local = self._local(face, predicted, lo)
-        box = _apply(local, _corners(face.template.shape))
-        shift = np.floor(box.min(0)) - 1
-        size = (int(np.ceil(box.max(0)[0] - shift[0])) + 2, int(np.ceil(box.max(0)[1] - shift[1])) + 2)
-        placed = local.copy()
-        placed[:, 2] -= shift
-        patch = cv2.warpAffine(face.template, placed, size, flags=cv2.INTER_LINEAR)
-        if patch.shape[0] >= channel.shape[0] or patch.shape[1] >= channel.shape[1] or patch.max() <= 0:
-            return predicted
-        scores = cv2.matchTemplate(channel, patch, cv2.TM_CCOEFF_NORMED)
-        ys, xs = np.mgrid[0:scores.shape[0], 0:scores.shape[1]]
-        prior = _MATCH_PRIOR / self.scale**2 * ((xs - shift[0]) ** 2 + (ys - shift[1]) ** 2)
-        best = np.unravel_index(int(np.argmax(scores - prior)), scores.shape)
-        out = predicted.copy()
-        out[:, 2] += np.array([best[1] - shift[0], best[0] - shift[1]])
-        return out
+        """Template matching of the face over the search region, under the predicted turn
+        and shape and turned a little either way (a fast turn): the best translation and
+        turn, mildly preferring the predicted place."""
+        best, best_score = predicted, -np.inf
+        turns = (0.0,) if face.round else _MATCH_TURNS
+        for degrees in turns:
+            guess = self._turned(face, predicted, degrees)
+            local = self._local(face, guess, lo)
+            box = _apply(local, _corners(face.template.shape))
+            shift = np.floor(box.min(0)) - 1
+            size = (int(np.ceil(box.max(0)[0] - shift[0])) + 2, int(np.ceil(box.max(0)[1] - shift[1])) + 2)
+            placed = local.copy()
+            placed[:, 2] -= shift
+            patch = cv2.warpAffine(face.template, placed, size, flags=cv2.INTER_LINEAR)
+            if patch.shape[0] >= channel.shape[0] or patch.shape[1] >= channel.shape[1] or patch.max() <= 0:
+                continue
+            scores = cv2.matchTemplate(channel, patch, cv2.TM_CCOEFF_NORMED)
+            ys, xs = np.mgrid[0:scores.shape[0], 0:scores.shape[1]]
+            scores -= _MATCH_PRIOR / self.scale**2 * ((xs - shift[0]) ** 2 + (ys - shift[1]) ** 2)
+            at = np.unravel_index(int(np.argmax(scores)), scores.shape)
+            if scores[at] > best_score:
+                best, best_score = guess.copy(), float(scores[at])
+                best[:, 2] += np.array([at[1] - shift[0], at[0] - shift[1]])
+        return best
 
     def _register(self, face: _Face, channel: np.ndarray, known: np.ndarray, start: np.ndarray, lo: np.ndarray,
                   motion: int, rectify: bool) -> np.ndarray | None:
