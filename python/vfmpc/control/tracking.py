@@ -18,13 +18,13 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    matching finds the face again after a fast move; OpenCV's ECC (``cv2.findTransformECC``)
    registers the template from the prediction (also turned 20° either way: a fast turn), the
    previous estimate and the match, as a rigid motion in the plane of the face (see 4), then
-   as an affine one. Pixels of colours
-   never seen around the face at first (the pusher rod passing over it) are left out where
-   the face is expected, and blobs that disagree with the template (a same-coloured object
-   come close) are left out of the rigid fits. The candidate that agrees best with the
-   template, less a cost for a far jump, wins; holding still competes at a discount, and the
-   track holds while nothing converges (the point hidden) and registers again once the face
-   is seen.
+   as an affine one. Pixels of colours never seen around the face at first (the pusher rod
+   passing over it), or nearer the face's colour than anything around it was (a pale rod
+   over a pale face), are left out where the face is expected, and blobs that disagree with
+   the template (a same-coloured object come close) are left out of the rigid fits. The
+   candidate that agrees best with the template, less a cost for a far jump, wins; holding
+   still competes at a discount, and the track holds while nothing converges (the point
+   hidden) and registers again once the face is seen.
 3. **Round faces** (a cylinder's top) only translate: a uniformly coloured cylinder's turning
    cannot be seen, so a point off its centre is lost by as much as the cylinder turns.
 4. **Foreshortening.** The camera looks obliquely at the table, so a turn of an object is no
@@ -175,13 +175,14 @@ def _palette(rgb: np.ndarray) -> np.ndarray:
     return grown[1:-1, 1:-1, 1:-1]
 
 
-def _known(palette: np.ndarray, rgb: np.ndarray, width: int) -> np.ndarray:
-    """bool [h, w]: False on occluders (the rod, an object that came close): blobs at least
-    ``width`` pixels across of colours not seen around the face at first (thinner runs are
-    the blends along edges that moved)."""
+def _known(palette: np.ndarray, rgb: np.ndarray, channel: np.ndarray, width: int) -> np.ndarray:
+    """bool [h, w]: False on occluders (the rod, an object come close): blobs at least
+    ``width`` pixels across of colours not seen around the face at first, or of colours
+    nearer the face's than anything around it was (a pale rod over a pale face); thinner
+    runs are the blends along edges that moved."""
     q = rgb // _PALETTE_BIN
-    new = (~palette[q[..., 0], q[..., 1], q[..., 2]]).astype(np.uint8)
-    return cv2.morphologyEx(new, cv2.MORPH_OPEN, np.ones((width, width), np.uint8)) == 0
+    new = ~palette[q[..., 0], q[..., 1], q[..., 2]] | ((channel > 0.15) & (channel < 0.85))
+    return cv2.morphologyEx(new.astype(np.uint8), cv2.MORPH_OPEN, np.ones((width, width), np.uint8)) == 0
 
 
 def _angle(linear: np.ndarray) -> float:
@@ -452,7 +453,7 @@ class FlowTracker:
         lo, hi = region
         crop = frame[lo[1]:hi[1], lo[0]:hi[0]]
         channel = _face_channel(_lab(crop), face.seed, face.scale)
-        known = _known(face.palette, crop, max(3, int(round(self.scale)) + 1))
+        known = _known(face.palette, crop, channel, max(3, int(round(self.scale)) + 1))
         matched = self._match(face, channel, predicted, lo)
         # A round face turns unseen: it only translates.
         motion = cv2.MOTION_TRANSLATION if face.round else cv2.MOTION_EUCLIDEAN
