@@ -91,8 +91,8 @@ class Controller:
         self._started = True
 
     def default_tracker(self, obs: dict) -> PixelTracker:
-        """The project's tracker: DIS optical flow on the camera at 256x256 (``FlowTracker``),
-        for pixels at the resolution of the observation ``obs``."""
+        """The project's tracker: registration to the first frame on the camera at 256x256
+        (``FlowTracker``), for pixels at the resolution of the observation ``obs``."""
         return FlowTracker(int(np.asarray(obs["image"]).shape[0]))
 
     def act(self, *args: Any) -> np.ndarray:

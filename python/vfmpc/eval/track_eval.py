@@ -436,7 +436,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, help="write the results JSON here")
     parser.add_argument("--gif", default=None, help="write one GIF per episode into this folder")
     parser.add_argument("--no-resume", action="store_true", help="ignore episodes finished by an earlier run")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
