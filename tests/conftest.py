@@ -1,4 +1,6 @@
 """Fixtures shared by several test modules."""
+import os
+
 import pytest
 
 
@@ -10,3 +12,8 @@ def env():
     env = PushEnv(image_size=64)
     yield env
     env.close()
+
+
+# load_predictor's backend "auto" compiles the model on first use (minutes, once per machine
+# and checkpoint); the tests of the backends name theirs, everything else runs eager.
+os.environ.setdefault("VFMPC_BACKEND", "eager")

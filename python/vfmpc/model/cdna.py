@@ -22,7 +22,7 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import torch
 import torch.nn.functional as F
@@ -145,6 +145,30 @@ def apply_cdna(image: Tensor, kernels: Tensor, masks: Tensor) -> Tensor:
     return masks[:, :1] * image + (masks[:, 1:].unsqueeze(1) * moved).sum(dim=2)
 
 
+def apply_cdna_shifted(image: Tensor, kernels: Tensor, masks: Tensor) -> Tensor:
+    """:func:`apply_cdna` computed another way: the masks and kernels first make one
+    per-pixel kernel field ``W(y,x,i,j) = Σ_c m_c(y,x)·K_c(i,j)``, then the k·k shifted copies
+    of the image are summed with it. Same operator, other rounding (≈1e-7). It is what the
+    compiled and exported backends run: its batch is an ordinary dimension (the grouped
+    convolution above has batch × channels groups, which an ONNX graph with a dynamic batch
+    cannot express), and a compiler fuses the k·k shifted multiply-adds into one loop.
+    """
+    b, ch, h, w = image.shape
+    c, k = kernels.shape[1], kernels.shape[-1]
+    r = k // 2
+    field = torch.bmm(kernels.reshape(b, c, k * k).transpose(1, 2), masks[:, 1:].reshape(b, c, h * w))
+    field = field.view(b, k * k, 1, h, w)
+    padded = F.pad(image, (r, r, r, r))
+    out = masks[:, :1] * image
+    for i in range(k):
+        for j in range(k):
+            out = out + field[:, i * k + j] * padded[:, :, i : i + h, j : j + w]
+    return out
+
+
+CDNAOperator = Callable[[Tensor, Tensor, Tensor], Tensor]
+
+
 def apply_dna(image: Tensor, flows: Tensor) -> Tensor:
     """The dense flow operator (docs/ARCHITECTURE.md): image [B, ch, h, w], flows [B, h, w, k, k] →
     ``I'(y,x) = Σ_{i,j} F(y,x,i,j) · I(y+i−r, x+j−r)``."""
@@ -240,9 +264,12 @@ class CDNA(nn.Module):
         enc2 = F.relu(self.enc2(h4))
         return Encoded(enc0=enc0, enc1=enc1, enc2=enc2, states=states)
 
-    def decode(self, enc: Encoded, image: Tensor, state: Tensor, action: Tensor) -> tuple[StepOutput, LSTMStates]:
+    def decode(
+        self, enc: Encoded, image: Tensor, state: Tensor, action: Tensor, cdna_operator: CDNAOperator = apply_cdna
+    ) -> tuple[StepOutput, LSTMStates]:
         """The rest of one step: tile action and state into the bottleneck, decode the flow and
-        apply it to `image` [B, 3, h, w]. state [B, S], action [B, A]."""
+        apply it to `image` [B, 3, h, w]. state [B, S], action [B, A]. `cdna_operator`:
+        :func:`apply_cdna` or :func:`apply_cdna_shifted` (the same operator)."""
         states = list(enc.states)
         state_action = torch.cat([action, state], dim=1)
         bottleneck = enc.enc2
@@ -263,15 +290,17 @@ class CDNA(nn.Module):
             logits = self.kernel_head(h5.flatten(start_dim=1)).view(-1, self.config.num_masks, k, k)
             kernels = normalise_kernels(logits, self.config.kernel_norm, dim=(2, 3))
             masks = torch.softmax(self.mask_head(enc6), dim=1)
-            out = StepOutput(apply_cdna(image, kernels, masks), next_state, kernels=kernels, masks=masks)
+            out = StepOutput(cdna_operator(image, kernels, masks), next_state, kernels=kernels, masks=masks)
         else:
             logits = self.flow_head(enc6).permute(0, 2, 3, 1).reshape(-1, *image.shape[2:], k, k)
             flows = normalise_kernels(logits, self.config.kernel_norm, dim=(3, 4))
             out = StepOutput(apply_dna(image, flows), next_state, flows=flows)
         return out, states
 
-    def step(self, image: Tensor, state: Tensor, action: Tensor, states: LSTMStates) -> tuple[StepOutput, LSTMStates]:
-        return self.decode(self.encode(image, states), image, state, action)
+    def step(
+        self, image: Tensor, state: Tensor, action: Tensor, states: LSTMStates, cdna_operator: CDNAOperator = apply_cdna
+    ) -> tuple[StepOutput, LSTMStates]:
+        return self.decode(self.encode(image, states), image, state, action, cdna_operator)
 
     def rollout(
         self,

@@ -10,6 +10,7 @@ the action-dependent rest of the network runs at batch M.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,8 +18,19 @@ import numpy as np
 import torch
 
 from vfmpc.errors import InputError
-from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, Encoded, LSTMStates, expand_batch
+from vfmpc.model.backends import (
+    ARTEFACT_BACKENDS,
+    AUTO_ORDER,
+    BACKEND_ENV,
+    MAX_SAMPLES,
+    ArtefactBackend,
+    BackendUnavailable,
+    EagerBackend,
+    check_backend,
+)
+from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, LSTMStates, expand_batch
 from vfmpc.model.checkpoint import load_model
+from vfmpc.model.rollout import FlowRollout, output_names
 
 
 def configure_threads() -> int:
@@ -84,11 +96,95 @@ def _check_array(name: str, value: Any, dtype: type, ndim: int) -> np.ndarray:
 class VideoPredictor:
     """A trained CDNA network in inference mode, with the planner's interface."""
 
-    def __init__(self, model: CDNA, device: str | torch.device | None = None, source: str = "") -> None:
+    def __init__(
+        self, model: CDNA, device: str | torch.device | None = None, source: str = "", backend: str = "eager"
+    ) -> None:
+        """`backend`: "eager", "compiled", "onnx" or "auto" (see ``vfmpc.model.backends``).
+        BackendUnavailable if the named one cannot run here (the message says what to install)."""
+        check_backend(backend)
         configure_threads()
         self.device = choose_device(device)
         self.model = model.to(self.device).eval()
         self.source = source
+        self.requested_backend = backend
+        self._eager = EagerBackend(FlowRollout(self.model).eval())
+        self._backend: EagerBackend | ArtefactBackend = self._eager
+        self._failed: set[tuple[str, int]] = set()  # (backend, horizon) that failed: served eager
+        self._warned_samples = False
+        self._auto_candidates: list[str] = []
+        if backend == "auto":
+            chosen = os.environ.get(BACKEND_ENV, "").strip()
+            if chosen:
+                check_backend(chosen)
+            self._auto_candidates = [chosen] if chosen and chosen != "auto" else list(AUTO_ORDER)
+            self._next_auto_candidate()
+        elif backend != "eager":
+            self._backend = ARTEFACT_BACKENDS[backend](self._eager.rollout, self.device)
+
+    def _next_auto_candidate(self) -> None:
+        """Move "auto" to its next candidate that can run here (eager always can)."""
+        while self._auto_candidates:
+            name = self._auto_candidates.pop(0)
+            if name == "eager":
+                break
+            try:
+                self._backend = ARTEFACT_BACKENDS[name](self._eager.rollout, self.device)
+                return
+            except BackendUnavailable:
+                continue
+        self._backend = self._eager
+
+    @property
+    def backend(self) -> str:
+        """The backend that runs predict_flows now ("auto" resolved)."""
+        return self._backend.name
+
+    def prepare(self, horizon: int, samples: tuple[int, ...] = ()) -> float:
+        """Load or build what the backend needs for `horizon`-step rollouts now, so that the
+        first plan does not pay for it (every M is served; `samples` only names the planner's
+        sizes in the first run's message). Returns the seconds spent building."""
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        while self._backend is not self._eager and (self._backend.name, horizon) not in self._failed:
+            backend = self._backend
+            try:
+                return backend.prepare(horizon, tuple(samples))
+            except BackendUnavailable:
+                raise
+            except Exception as exc:
+                self._backend_failed(backend, horizon, exc)
+        return 0.0
+
+    def _backend_failed(self, backend: ArtefactBackend, horizon: int, exc: Exception) -> None:
+        """A build or run failed: "auto" moves on to its next candidate; a named backend serves
+        this horizon through eager from now on. Either way with a warning, never a wrong answer."""
+        reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        if self.requested_backend == "auto":
+            warnings.warn(f"vfmpc: backend {backend.name!r} failed ({reason}); trying the next one", RuntimeWarning,
+                          stacklevel=4)
+            self._next_auto_candidate()
+        else:
+            self._failed.add((backend.name, horizon))
+            warnings.warn(f"vfmpc: backend {backend.name!r} failed at H={horizon} ({reason}); running eager",
+                          RuntimeWarning, stacklevel=4)
+
+    def _rollout(self, images: torch.Tensor, states: torch.Tensor, actions: torch.Tensor) -> tuple[np.ndarray, ...]:
+        samples, horizon = int(actions.shape[0]), int(actions.shape[1])
+        while self._backend is not self._eager and (self._backend.name, horizon) not in self._failed:
+            backend = self._backend
+            if samples > MAX_SAMPLES:
+                if not self._warned_samples:
+                    self._warned_samples = True
+                    warnings.warn(f"vfmpc: M={samples} exceeds the {MAX_SAMPLES} samples a {backend.name} model "
+                                  "serves; running eager", RuntimeWarning, stacklevel=3)
+                break
+            try:
+                return backend(images, states, actions)
+            except BackendUnavailable:
+                raise
+            except Exception as exc:
+                self._backend_failed(backend, horizon, exc)
+        return self._eager(images, states, actions)
 
     @property
     def config(self) -> CDNAConfig:
@@ -125,73 +221,49 @@ class VideoPredictor:
     def predict_flows(self, context_images: Any, context_states: Any, actions: Any, share_context: bool = True) -> FlowPrediction:
         """Roll the model out for each of the M action sequences from the same two context
         frames. context_images uint8 [2, h, w, 3], context_states float32 [2, S],
-        actions float32 [M, H, A]. `share_context=False` runs the context at batch M (the naive
-        way; same numbers, kept for the benchmark and the equivalence test)."""
+        actions float32 [M, H, A]. The context runs once at batch 1 (``FlowRollout``) on the
+        predictor's backend. `share_context=False` runs the context at batch M, step by step
+        in eager PyTorch (the naive way; same numbers, kept for the benchmark and as the
+        reference the backends are tested against)."""
         images, states, acts = self._validate(context_images, context_states, actions)
-        m, horizon, _ = acts.shape
-        cfg = self.config
         dev = self.device
+        ctx_img = torch.from_numpy(images).to(dev).permute(0, 3, 1, 2).float().div_(255.0)  # [2, 3, h, w]
+        ctx_state = torch.from_numpy(states).to(dev)
+        act = torch.from_numpy(acts).to(dev)
+        if share_context:
+            outputs = self._rollout(ctx_img, ctx_state, act)
+        else:
+            outputs = self._naive_rollout(ctx_img, ctx_state, act)
+        return FlowPrediction(**dict(zip(output_names(self.model), outputs)))
+
+    def _naive_rollout(self, ctx_img: torch.Tensor, ctx_state: torch.Tensor, act: torch.Tensor) -> tuple[np.ndarray, ...]:
+        m, horizon = act.shape[:2]
+        model = self.model
         with torch.inference_mode():
-            ctx_img = torch.from_numpy(images).to(dev).permute(0, 3, 1, 2).float().div_(255.0)  # [2, 3, h, w]
-            ctx_state = torch.from_numpy(states).to(dev)
-            act = torch.from_numpy(acts).to(dev)
-            batch = 1 if share_context else m
-            ctx_img = expand_batch(ctx_img.unsqueeze(0), batch)  # [b, 2, 3, h, w]
-            ctx_state = expand_batch(ctx_state.unsqueeze(0), batch)
-
-            model = self.model
+            images = expand_batch(ctx_img.unsqueeze(0), m)  # [M, 2, 3, h, w]
+            states = expand_batch(ctx_state.unsqueeze(0), m)
             lstm: LSTMStates = model.initial_states()
-            zero_action = act.new_zeros(batch, cfg.action_dim)
-            _, lstm = model.step(ctx_img[:, 0], ctx_state[:, 0], zero_action, lstm)
-            enc = model.encode(ctx_img[:, 1], lstm)
-            image, state = ctx_img[:, 1], ctx_state[:, 1]
-            if share_context:
-                enc = Encoded(
-                    enc0=expand_batch(enc.enc0, m),
-                    enc1=expand_batch(enc.enc1, m),
-                    enc2=expand_batch(enc.enc2, m),
-                    states=[None if s is None else (expand_batch(s[0], m), expand_batch(s[1], m)) for s in enc.states],
-                )
-                image, state = expand_batch(image, m), expand_batch(state, m)
-
-            # Outputs are written straight into [M, H, ...] buffers: one copy per step, none at the end.
-            h = w = cfg.image_size
-            k, c = cfg.kernel_size, cfg.num_masks
-            out_images = torch.empty(m, horizon, h, w, 3, device=dev)
-            out_states = torch.empty(m, horizon, cfg.state_dim, device=dev)
-            if cfg.transform == "cdna":
-                out_kernels = torch.empty(m, horizon, c, k, k, device=dev)
-                out_masks = torch.empty(m, horizon, c + 1, h, w, device=dev)
-            else:
-                out_flows = torch.empty(m, horizon, h, w, k, k, device=dev)
+            _, lstm = model.step(images[:, 0], states[:, 0], act.new_zeros(m, act.shape[2]), lstm)
+            image, state = images[:, 1], states[:, 1]
+            steps = []
             for t in range(horizon):
-                if t > 0:
-                    enc = model.encode(image, lstm)
-                step, lstm = model.decode(enc, image, state, act[:, t])
-                image, state = step.image, step.state
-                out_images[:, t] = image.permute(0, 2, 3, 1)
-                out_states[:, t] = state
-                if cfg.transform == "cdna":
-                    out_kernels[:, t] = step.kernels
-                    out_masks[:, t] = step.masks
-                else:
-                    out_flows[:, t] = step.flows
-            out_images.clamp_(0.0, 1.0)  # the flow keeps [0, 1]; this only removes rounding
-
-            def to_numpy(t: torch.Tensor) -> np.ndarray:
-                return np.ascontiguousarray(t.cpu().numpy())  # no-op on CPU tensors
-
-            if cfg.transform == "cdna":
-                return FlowPrediction(
-                    images=to_numpy(out_images),
-                    states=to_numpy(out_states),
-                    kernels=to_numpy(out_kernels),
-                    masks=to_numpy(out_masks),
-                )
-            return FlowPrediction(images=to_numpy(out_images), states=to_numpy(out_states), flows=to_numpy(out_flows))
+                out, lstm = model.step(image, state, act[:, t], lstm)
+                image, state = out.image, out.state
+                steps.append(out)
+            result = [torch.stack([s.image for s in steps], 1).permute(0, 1, 3, 4, 2).clamp(0.0, 1.0),
+                      torch.stack([s.state for s in steps], 1)]
+            if self.config.transform == "cdna":
+                result += [torch.stack([s.kernels for s in steps], 1), torch.stack([s.masks for s in steps], 1)]
+            else:
+                result.append(torch.stack([s.flows for s in steps], 1))
+            return tuple(np.ascontiguousarray(r.cpu().numpy()) for r in result)
 
 
-def load_predictor(checkpoint: str | os.PathLike[str] = "default", device: str | torch.device | None = None) -> VideoPredictor:
-    """A VideoPredictor from a checkpoint path, or "default" for the shipped one."""
+def load_predictor(
+    checkpoint: str | os.PathLike[str] = "default", device: str | torch.device | None = None, backend: str = "auto"
+) -> VideoPredictor:
+    """A VideoPredictor from a checkpoint path, or "default" for the shipped one. `backend`:
+    "auto" (the fastest that runs here, see ``vfmpc.model.backends``), "eager", "compiled", "onnx"."""
+    check_backend(backend)
     model, _ = load_model(checkpoint, device="cpu")
-    return VideoPredictor(model, device=device, source=str(checkpoint))
+    return VideoPredictor(model, device=device, source=str(checkpoint), backend=backend)

@@ -1,0 +1,277 @@
+"""How a :class:`~vfmpc.model.predictor.VideoPredictor` runs its rollout.
+
+* ``eager``: :class:`~vfmpc.model.rollout.FlowRollout` in PyTorch, op by op (the reference).
+* ``compiled``: the rollout exported with ``torch.export`` (M a dynamic dimension, H
+  unrolled) and compiled ahead of time by TorchInductor (AOTInductor, weights frozen into
+  the code) into one ``.pt2`` package per horizon. Loading a cached package takes well under a
+  second; building one takes minutes on a 2-core CPU, once per checkpoint, horizon and torch
+  version.
+* ``onnx``: the same exported rollout run by ONNX Runtime's CPU provider (the ``vfmpc[onnx]``
+  extra), one ``.onnx`` file per horizon.
+* ``auto``: the first of :data:`AUTO_ORDER` that is installed, builds, and reproduces eager
+  on this machine (``$VFMPC_BACKEND`` overrides the choice).
+
+Artefacts live in the cache (``vfmpc.model.cache``). Each one is checked against eager on
+random inputs whenever it is loaded; one that fails to load or to agree is deleted and built
+again, so a stale, foreign or truncated file costs a rebuild, never a wrong answer.
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+import shutil
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from vfmpc.model.cache import artefact_key, build_atomically, cache_root, discard, machine_tag, model_digest
+from vfmpc.model.cdna import CONTEXT_FRAMES, apply_cdna_shifted
+from vfmpc.model.rollout import FlowRollout, output_names
+
+BACKENDS = ("eager", "compiled", "onnx")
+BACKEND_CHOICES = ("auto", *BACKENDS)
+# What "auto" tries, fastest first (benches/model_speed.py on the 2-core VM, docs/ARCHITECTURE.md).
+AUTO_ORDER = ("compiled", "eager")
+BACKEND_ENV = "VFMPC_BACKEND"
+# A built artefact must reproduce eager's outputs this closely (float32, same operator).
+VERIFY_ATOL = 1e-4
+# The dynamic sample dimension of an exported rollout: any M in [1, MAX_SAMPLES].
+MAX_SAMPLES = 4096
+# Bump when the exported graph changes in a way the key does not see (e.g. FlowRollout's code).
+ARTEFACT_FORMAT = 1
+
+Outputs = tuple[np.ndarray, ...]
+Runner = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], Outputs]
+
+
+class BackendUnavailable(RuntimeError):
+    """A backend that cannot run here: a missing package, no compiler, an unsupported device.
+    The message is one line that says what to install."""
+
+
+def check_backend(name: Any) -> str:
+    if not isinstance(name, str) or name not in BACKEND_CHOICES:
+        raise ValueError(f"backend must be one of {', '.join(BACKEND_CHOICES)}; got {name!r}")
+    return name
+
+
+def missing_requirement(name: str, device: torch.device) -> str | None:
+    """Why backend `name` cannot run on `device` here, or None if it can."""
+    if name == "onnx":
+        if device.type != "cpu":
+            return f"backend 'onnx' runs on the CPU only (ONNX Runtime's CPU provider), not on {device}"
+        for package in ("onnxruntime", "onnx", "onnxscript"):
+            if importlib.util.find_spec(package) is None:
+                return f"backend 'onnx' needs the package {package}: pip install 'vfmpc[onnx]'"
+    if name == "compiled" and device.type == "cpu":
+        compiler = os.environ.get("CXX") or "g++"
+        if shutil.which(compiler) is None and shutil.which("c++") is None:
+            return "backend 'compiled' needs a C++ compiler (g++) for TorchInductor: apt-get install g++"
+    return None
+
+
+def _numpy_outputs(outputs: Sequence[Any]) -> Outputs:
+    return tuple(np.ascontiguousarray(o.detach().cpu().numpy() if isinstance(o, torch.Tensor) else o) for o in outputs)
+
+
+class EagerBackend:
+    name = "eager"
+
+    def __init__(self, rollout: FlowRollout) -> None:
+        self.rollout = rollout
+
+    def prepare(self, horizon: int) -> None:
+        return None
+
+    def __call__(self, context_images: torch.Tensor, context_states: torch.Tensor, actions: torch.Tensor) -> Outputs:
+        with torch.inference_mode():
+            return _numpy_outputs(self.rollout(context_images, context_states, actions))
+
+
+def verification_inputs(model: torch.nn.Module, horizon: int, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """Seeded random context and 3 action sequences (M = 3: not a size export special-cases)."""
+    cfg = model.config
+    gen = torch.Generator().manual_seed(1234 + horizon)
+    images = torch.rand(CONTEXT_FRAMES, 3, cfg.image_size, cfg.image_size, generator=gen)
+    states = torch.randn(CONTEXT_FRAMES, cfg.state_dim, generator=gen)
+    actions = torch.rand(3, horizon, cfg.action_dim, generator=gen) * 2 - 1
+    return images.to(device), states.to(device), actions.to(device)
+
+
+class ArtefactBackend:
+    """A backend that runs a built file per horizon, cached on disk (compiled, onnx)."""
+
+    name = ""
+    suffix = ""
+    # Seconds a build took on the 2-core VM (¼-width model), for the first run's message.
+    typical_build_s = 0
+
+    def __init__(self, rollout: FlowRollout, device: torch.device, announce: Callable[[str], None] | None = None) -> None:
+        reason = missing_requirement(self.name, device)
+        if reason is not None:
+            raise BackendUnavailable(reason)
+        self.rollout = rollout
+        self.device = device
+        self.announce = announce or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        model = rollout.model
+        self.digest = model_digest(model, model.config.to_json())
+        self.reference = FlowRollout(model).eval()  # eager, with the grouped-convolution operator
+        self.export_module = FlowRollout(model, apply_cdna_shifted).eval()
+        self.runners: dict[int, Runner] = {}
+        self.build_seconds: dict[int, float] = {}
+
+    # -- subclass hooks
+    def versions(self) -> dict[str, str]:
+        return {"torch": torch.__version__}
+
+    def build(self, path: Path, horizon: int) -> None:
+        raise NotImplementedError
+
+    def load(self, path: Path) -> Runner:
+        raise NotImplementedError
+
+    # -- shared
+    def artefact_path(self, horizon: int) -> Path:
+        key = artefact_key(
+            backend=self.name, format=ARTEFACT_FORMAT, model=self.digest, horizon=horizon, max_samples=MAX_SAMPLES,
+            machine=machine_tag(self.device), versions=self.versions(),
+        )
+        return cache_root() / f"{self.name}-H{horizon}-{key}{self.suffix}"
+
+    def example_inputs(self, horizon: int, samples: int = 40) -> tuple[torch.Tensor, ...]:
+        images, states, _ = verification_inputs(self.rollout.model, horizon, self.device)
+        return images, states, torch.zeros(samples, horizon, self.rollout.model.config.action_dim, device=self.device)
+
+    def verify(self, runner: Runner, horizon: int) -> str | None:
+        """None if `runner` reproduces eager on seeded random inputs, else what differs."""
+        inputs = verification_inputs(self.rollout.model, horizon, self.device)
+        with torch.inference_mode():
+            expected = _numpy_outputs(self.reference(*inputs))
+        got = runner(*inputs)
+        if len(got) != len(expected):
+            return f"{len(got)} outputs, expected {len(expected)}"
+        for name, a, b in zip(output_names(self.rollout.model), got, expected):
+            if a.shape != b.shape:
+                return f"{name} has shape {a.shape}, expected {b.shape}"
+            err = float(np.max(np.abs(a - b))) if a.size else 0.0
+            if not err <= VERIFY_ATOL:
+                return f"{name} differs from eager by {err:.3g}"
+        return None
+
+    def _load_verified(self, path: Path, horizon: int) -> Runner | None:
+        try:
+            runner = self.load(path)
+            problem = self.verify(runner, horizon)
+        except Exception as exc:  # a truncated or foreign file fails in the loader's own way
+            problem = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        if problem is None:
+            return runner
+        warnings.warn(f"vfmpc: cached {self.name} model {path} is stale or corrupt ({problem}); rebuilding it",
+                      RuntimeWarning, stacklevel=3)
+        discard(path)
+        return None
+
+    def prepare(self, horizon: int, samples: Sequence[int] = ()) -> float:
+        """Load or build the artefact for `horizon`; returns the seconds spent building (0 if cached)."""
+        if horizon in self.runners:
+            return 0.0
+        path = self.artefact_path(horizon)
+        runner = self._load_verified(path, horizon) if path.exists() else None
+        spent = 0.0
+        if runner is None:
+            sizes = " and ".join(f"M={m}" for m in samples) if samples else "any M"
+            self.announce(
+                f"vfmpc: {self.verb} the model for {sizes} at H={horizon}, once, about {self.typical_build_s} s "
+                f"on a 2-core CPU (cached in {path.parent})"
+            )
+            start = time.perf_counter()
+            build_atomically(path, lambda tmp: self.build(tmp, horizon))
+            spent = time.perf_counter() - start
+            runner = self.load(path)
+            problem = self.verify(runner, horizon)
+            if problem is not None:
+                discard(path)
+                raise RuntimeError(f"the freshly built {self.name} model does not reproduce eager ({problem})")
+            self.announce(f"vfmpc: built in {spent:.0f} s")
+        self.runners[horizon] = runner
+        self.build_seconds[horizon] = spent
+        return spent
+
+    verb = "building"
+
+    def __call__(self, context_images: torch.Tensor, context_states: torch.Tensor, actions: torch.Tensor) -> Outputs:
+        horizon = int(actions.shape[1])
+        self.prepare(horizon, (int(actions.shape[0]),))
+        return self.runners[horizon](context_images, context_states, actions)
+
+    def _export(self, horizon: int) -> torch.export.ExportedProgram:
+        samples = torch.export.Dim("M", min=1, max=MAX_SAMPLES)
+        with torch.no_grad():
+            return torch.export.export(
+                self.export_module, self.example_inputs(horizon), dynamic_shapes=({}, {}, {0: samples}), strict=False
+            )
+
+
+class CompiledBackend(ArtefactBackend):
+    name = "compiled"
+    suffix = ".pt2"
+    verb = "compiling"
+    typical_build_s = 200
+
+    def build(self, path: Path, horizon: int) -> None:
+        # Inductor's own cache under ours, so a rebuild of the same graph reuses compiled kernels.
+        os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(cache_root() / "inductor"))
+        program = self._export(horizon)
+        torch._inductor.aoti_compile_and_package(program, package_path=str(path), inductor_configs={"freezing": True})
+
+    def load(self, path: Path) -> Runner:
+        compiled = torch._inductor.aoti_load_package(str(path))
+
+        def run(context_images: torch.Tensor, context_states: torch.Tensor, actions: torch.Tensor) -> Outputs:
+            with torch.inference_mode():
+                return _numpy_outputs(compiled(context_images, context_states, actions))
+
+        return run
+
+
+class OnnxBackend(ArtefactBackend):
+    name = "onnx"
+    suffix = ".onnx"
+    verb = "exporting"
+    typical_build_s = 30
+
+    def versions(self) -> dict[str, str]:
+        import onnxruntime
+
+        return {"torch": torch.__version__, "onnxruntime": onnxruntime.__version__}
+
+    def build(self, path: Path, horizon: int) -> None:
+        import onnx
+
+        program = self._export(horizon)
+        onnx_program = torch.onnx.export(program, dynamo=True, optimize=True, verbose=False)
+        onnx.save(onnx_program.model_proto, str(path))
+
+    def load(self, path: Path) -> Runner:
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.inter_op_num_threads = 1
+        options.log_severity_level = 3
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        names = [i.name for i in session.get_inputs()]
+
+        def run(context_images: torch.Tensor, context_states: torch.Tensor, actions: torch.Tensor) -> Outputs:
+            feed = {n: t.detach().cpu().numpy() for n, t in zip(names, (context_images, context_states, actions))}
+            return tuple(np.ascontiguousarray(o) for o in session.run(None, feed))
+
+        return run
+
+
+ARTEFACT_BACKENDS = {"compiled": CompiledBackend, "onnx": OnnxBackend}

@@ -1,0 +1,88 @@
+"""The on-disk cache of compiled and exported models.
+
+One folder, ``$VFMPC_CACHE`` or else ``$XDG_CACHE_HOME/vfmpc`` or ``~/.cache/vfmpc``. Every
+artefact is named by a key that hashes everything its validity depends on: the weights and
+config (the model digest), the library versions, the device and CPU, and the shapes it was
+built for. A changed checkpoint or an upgraded torch therefore looks up a different file
+instead of loading a stale one; a file that fails to load or to reproduce eager's outputs is
+deleted and rebuilt by the caller.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+CACHE_ENV = "VFMPC_CACHE"
+
+
+def cache_root() -> Path:
+    """The cache folder (not created here)."""
+    explicit = os.environ.get(CACHE_ENV)
+    if explicit:
+        return Path(explicit).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "vfmpc"
+
+
+def model_digest(model: torch.nn.Module, config_json: str) -> str:
+    """SHA-256 of the config and every parameter and buffer, in name order."""
+    h = hashlib.sha256(config_json.encode())
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(str(t.dtype).encode())
+        h.update(repr(tuple(t.shape)).encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def machine_tag(device: torch.device) -> str:
+    """What compiled code depends on beyond the model: the device kind and, on the CPU, the
+    instruction set inductor generated code for (a cache copied to an older CPU must miss)."""
+    if device.type == "cuda":
+        major, minor = torch.cuda.get_device_capability(device)
+        return f"cuda-sm{major}{minor}-{torch.version.cuda}"
+    # The CPU's feature flags, not inductor's ISA probe: that one compiles a test program
+    # (a minute on a loaded 2-core machine), which a cache lookup must not cost.
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1] for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        pass
+    digest = hashlib.sha256(" ".join(sorted(flags.split())).encode()).hexdigest()[:12]
+    return f"cpu-{platform.machine()}-{digest}"
+
+
+def artefact_key(**parts: Any) -> str:
+    """A short stable name for the artefact that `parts` (JSON-able values) describe."""
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def build_atomically(path: Path, build: Callable[[Path], None]) -> None:
+    """Run ``build(tmp)`` into a temporary file beside `path`, then rename it into place, so
+    that a killed build never leaves a truncated artefact under the final name."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        build(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def discard(path: Path) -> None:
+    """Remove a stale or corrupt artefact (another process may have removed it already)."""
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
