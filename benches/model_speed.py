@@ -1,12 +1,20 @@
-"""Speed of the video model on this machine.
+"""Speed of the video model on this machine, every candidate in one run, printing ratios.
 
-1. ``predict_flows`` at M ∈ {20, 40, 200}, H = 3: the shared context (context steps once at
-   batch 1, broadcast to M) against the naive batch (context run M times).
-2. One training step (forward, backward, Adam) at the default batch of ``vfmpc train``.
+1. ``predict_flows`` (H = 3) for every inference backend (eager, compiled, onnx where
+   installed) × model width (the shipped ¼-width checkpoint, a ½-width network) × M (the
+   planner's 20 replanning and 40 first-plan samples) × 1 and 2 threads.
+2. The shared context against the naive batch (context run M times), eager.
+3. One training step (forward, backward, Adam) eager and ``torch.compile``d, at batch 16
+   and 32 × widths ¼ and ½.
+4. Start-up: ``load_predictor`` + ``prepare`` from a warm cache (what a second ``vfmpc demo``
+   pays before planning).
 
-Usage: VFMPC_THREADS=2 python benches/model_speed.py [--checkpoint default|PATH] [--repeats 5]
-Without a usable checkpoint it times a freshly initialised network of the shipped default's
-shape (¼ width, 64×64), which costs the same.
+Other jobs share the cores, so the candidates are timed in alternation: each round times
+every candidate of a cell once (median of ``--repeats`` calls), ratios are taken within a
+round, and the table gives the median and the range over ``--rounds`` rounds.
+
+Usage: python benches/model_speed.py [--rounds 3] [--repeats 3] [--json out.json]
+Artefacts are built into the usual cache (``$VFMPC_CACHE``) the first time: minutes.
 """
 from __future__ import annotations
 
@@ -14,19 +22,23 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import time
+from typing import Callable
 
 import numpy as np
 import torch
 
 from vfmpc.model import CDNA, CDNAConfig, VideoPredictor, load_predictor
+from vfmpc.model.backends import BACKENDS, missing_requirement
 from vfmpc.model.cdna import CONTEXT_FRAMES, GroundTruthChooser
-from vfmpc.model.predictor import configure_threads
+from vfmpc.model.train import TrainingLosses
+
+HORIZON = 3
 
 
-def timed(fn, repeats: int) -> float:
-    """Median seconds of `repeats` calls after one warm-up call."""
-    fn()
+def median_call_s(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm-up
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -35,21 +47,77 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench_predict(pred: VideoPredictor, ms: list[int], horizon: int, repeats: int) -> list[dict]:
-    rng = np.random.default_rng(0)
-    size, cfg = pred.image_size, pred.config
-    images = rng.integers(0, 256, (CONTEXT_FRAMES, size, size, 3), dtype=np.uint8)
+def fmt_range(values: list[float], digits: int = 0) -> str:
+    med = statistics.median(values)
+    return f"{med:.{digits}f} [{min(values):.{digits}f}–{max(values):.{digits}f}]"
+
+
+def planning_inputs(cfg: CDNAConfig, m: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 256, (CONTEXT_FRAMES, cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
     states = rng.normal(size=(CONTEXT_FRAMES, cfg.state_dim)).astype(np.float32)
+    actions = rng.uniform(-0.5, 0.5, (m, HORIZON, cfg.action_dim)).astype(np.float32)
+    return images, states, actions
+
+
+def models(checkpoint: str) -> dict[str, CDNA]:
+    """¼ width: the shipped checkpoint (or a fresh net of its shape); ½ width: a fresh net
+    (the cost does not depend on the weights)."""
+    from vfmpc.model.checkpoint import load_model
+
+    try:
+        quarter, _ = load_model(checkpoint)
+        name = "¼ (shipped)"
+    except (FileNotFoundError, ValueError):
+        torch.manual_seed(0)
+        quarter, name = CDNA(CDNAConfig(width=0.25)), "¼ (fresh)"
+    torch.manual_seed(0)
+    return {name: quarter, "½ (fresh)": CDNA(CDNAConfig(width=0.5))}
+
+
+def bench_inference(nets: dict[str, CDNA], backends: list[str], threads: list[int], ms: list[int], rounds: int,
+                    repeats: int) -> list[dict]:
+    preds: dict[tuple[str, str], VideoPredictor] = {}
+    for width, net in nets.items():
+        for backend in backends:
+            pred = VideoPredictor(net, device="cpu", backend=backend)
+            built = pred.prepare(HORIZON, tuple(ms))
+            print(f"  {backend:>8} {width}: {'built in %.0f s' % built if built else 'from the cache'}", flush=True)
+            preds[(width, backend)] = pred
     rows = []
-    for m in ms:
-        actions = rng.uniform(-1, 1, (m, horizon, cfg.action_dim)).astype(np.float32)
-        shared = timed(lambda: pred.predict_flows(images, states, actions, share_context=True), repeats)
-        naive = timed(lambda: pred.predict_flows(images, states, actions, share_context=False), repeats)
-        rows.append({"M": m, "H": horizon, "shared_ms": shared * 1e3, "naive_ms": naive * 1e3, "speedup": naive / shared})
+    for n in threads:
+        torch.set_num_threads(n)
+        for width in nets:
+            for m in ms:
+                cfg = preds[(width, "eager")].config
+                images, states, actions = planning_inputs(cfg, m)
+                per_round: dict[str, list[float]] = {b: [] for b in backends}
+                ratios: dict[str, list[float]] = {b: [] for b in backends}
+                for _ in range(rounds):
+                    ms_now = {b: 1e3 * median_call_s(lambda p=preds[(width, b)]: p.predict_flows(images, states, actions),
+                                                     repeats) for b in backends}
+                    for b in backends:
+                        per_round[b].append(ms_now[b])
+                        ratios[b].append(ms_now["eager"] / ms_now[b])
+                for b in backends:
+                    rows.append({"threads": n, "width": width, "M": m, "H": HORIZON, "backend": b,
+                                 "ms": per_round[b], "speedup_vs_eager": ratios[b]})
+                cells = "  ".join(f"{b} {fmt_range(per_round[b])} ms ({fmt_range(ratios[b], 2)}×)" for b in backends)
+                print(f"  threads={n} width={width} M={m}: {cells}", flush=True)
     return rows
 
 
-def bench_train_step(config: CDNAConfig, batch: int, seq_len: int, repeats: int) -> float:
+def bench_naive(net: CDNA, rounds: int, repeats: int) -> dict:
+    pred = VideoPredictor(net, device="cpu", backend="eager")
+    images, states, actions = planning_inputs(pred.config, 20)
+    shared, naive = [], []
+    for _ in range(rounds):
+        shared.append(1e3 * median_call_s(lambda: pred.predict_flows(images, states, actions), repeats))
+        naive.append(1e3 * median_call_s(lambda: pred.predict_flows(images, states, actions, share_context=False), repeats))
+    return {"shared_ms": shared, "naive_ms": naive}
+
+
+def train_step_fn(config: CDNAConfig, batch: int, seq_len: int, compiled: bool) -> Callable[[], None]:
     torch.manual_seed(0)
     model = CDNA(config)
     model.train()
@@ -59,46 +127,103 @@ def bench_train_step(config: CDNAConfig, batch: int, seq_len: int, repeats: int)
     states = torch.randn(batch, seq_len, config.state_dim)
     actions = torch.rand(batch, seq_len - 1, config.action_dim) * 2 - 1
     gen = torch.Generator().manual_seed(0)
+    losses = TrainingLosses(model, motion_weight=0.0, state_loss_weight=0.1)
+    forward = torch.compile(losses) if compiled else losses
 
     def step() -> None:
-        outs = model(images, states, actions, GroundTruthChooser(batch, 1000, 300.0, gen, torch.device("cpu")))
-        pred = torch.stack([o.image for o in outs], dim=1)
-        loss = torch.mean((pred - images[:, CONTEXT_FRAMES:]) ** 2)
+        gt = GroundTruthChooser(batch, 1000, 300.0, gen, torch.device("cpu")).draw(seq_len)
+        loss, _, _ = forward(images, states, actions, gt)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    return timed(step, repeats)
+    return step
+
+
+def bench_training(nets: dict[str, CDNA], batches: list[int], seq_len: int, threads: int, rounds: int,
+                   repeats: int) -> list[dict]:
+    torch.set_num_threads(threads)
+    rows = []
+    for width, net in nets.items():
+        for batch in batches:
+            eager = train_step_fn(net.config, batch, seq_len, compiled=False)
+            compiled = train_step_fn(net.config, batch, seq_len, compiled=True)
+            t0 = time.perf_counter()
+            compiled()  # compile (or load from inductor's cache)
+            compile_s = time.perf_counter() - t0
+            e, c = [], []
+            for _ in range(rounds):
+                e.append(1e3 * median_call_s(eager, repeats))
+                c.append(1e3 * median_call_s(compiled, repeats))
+            ratio = [a / b for a, b in zip(e, c)]
+            rows.append({"width": width, "batch": batch, "seq_len": seq_len, "threads": threads, "eager_ms": e,
+                         "compiled_ms": c, "speedup": ratio, "compile_s": compile_s})
+            print(f"  width={width} batch={batch}×{seq_len}: eager {fmt_range(e)} ms, compiled {fmt_range(c)} ms "
+                  f"({fmt_range(ratio, 2)}×; first call {compile_s:.0f} s)", flush=True)
+    return rows
+
+
+def bench_startup(checkpoint: str, backend: str) -> float:
+    """Seconds for load_predictor + prepare(H=3) in a fresh process, from the warm cache."""
+    import subprocess
+
+    code = ("import time; t = time.perf_counter(); from vfmpc.model import load_predictor; "
+            f"p = load_predictor({checkpoint!r}, device='cpu', backend={backend!r}); p.prepare({HORIZON}, (40, 20)); "
+            "print(time.perf_counter() - t)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", default="default")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--horizon", type=int, default=3)
-    parser.add_argument("--batch", type=int, default=16, help="training batch (vfmpc train's default)")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", default="1,2")
+    parser.add_argument("--samples", default="20,40", help="M values (the planner's replan and first-plan sizes)")
+    parser.add_argument("--train-batches", default="16,32")
+    parser.add_argument("--train-threads", type=int, default=2)
     parser.add_argument("--seq-len", type=int, default=10, help="training sequence length (vfmpc train's default)")
+    parser.add_argument("--skip-training", action="store_true")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
-    threads = configure_threads()
-    try:
-        pred = load_predictor(args.checkpoint, device="cpu")
-        source = str(args.checkpoint)
-    except (FileNotFoundError, ValueError):
-        pred = VideoPredictor(CDNA(CDNAConfig(width=0.25)), device="cpu")
-        source = "fresh ¼-width network"
-    print(f"threads={threads} model={source} width={pred.config.width} image={pred.image_size} "
-          f"cpu={os.cpu_count()} cores")
-    rows = bench_predict(pred, [20, 40, 200], args.horizon, args.repeats)
-    print(f"{'M':>5} {'H':>3} {'shared ms':>10} {'naive ms':>10} {'speedup':>8}")
-    for r in rows:
-        print(f"{r['M']:>5} {r['H']:>3} {r['shared_ms']:>10.1f} {r['naive_ms']:>10.1f} {r['speedup']:>8.2f}")
-    step_s = bench_train_step(pred.config, args.batch, args.seq_len, max(2, args.repeats // 2))
-    print(f"training step: batch {args.batch} × {args.seq_len} frames: {step_s * 1e3:.0f} ms")
+    threads = [int(t) for t in args.threads.split(",")]
+    ms = [int(m) for m in args.samples.split(",")]
+    backends = [b for b in BACKENDS if missing_requirement(b, torch.device("cpu")) is None]
+    nets = models(args.checkpoint)
+    print(f"vfmpc model speed: torch {torch.__version__}, {os.cpu_count()} cores, backends {', '.join(backends)}; "
+          f"times in ms, median [range] over {args.rounds} alternating rounds", flush=True)
+    print("inference (predict_flows, H=3):", flush=True)
+    inference = bench_inference(nets, backends, threads, ms, args.rounds, args.repeats)
+    torch.set_num_threads(threads[-1])
+    naive = bench_naive(next(iter(nets.values())), args.rounds, args.repeats)
+    print(f"shared context vs naive batch (eager, M=20, {threads[-1]} threads): {fmt_range(naive['shared_ms'])} vs "
+          f"{fmt_range(naive['naive_ms'])} ms", flush=True)
+    startup = {b: bench_startup(args.checkpoint, b) for b in backends if b != "eager"}
+    for b, s in startup.items():
+        print(f"start-up from the cache ({b}): load_predictor + prepare = {s:.1f} s", flush=True)
+    training = []
+    if not args.skip_training:
+        print(f"training step ({args.train_threads} threads):", flush=True)
+        training = bench_training(nets, [int(b) for b in args.train_batches.split(",")], args.seq_len,
+                                  args.train_threads, args.rounds, max(1, args.repeats - 1))
+
+    print("\ntargets:")
+    shipped, half = list(nets)
+    best = {}
+    for r in inference:
+        if r["threads"] == max(threads) and r["M"] == 20:
+            best[(r["width"], r["backend"])] = statistics.median(r["ms"])
+            if r["width"] == shipped and r["backend"] != "eager":
+                print(f"  shipped replan M=20 {r['backend']}: {fmt_range(r['speedup_vs_eager'], 2)}× eager (target ≥ 2)")
+    fastest_half = min(v for (w, _), v in best.items() if w == half)
+    print(f"  ½ width fastest {fastest_half:.0f} ms vs ¼ width eager {best[(shipped, 'eager')]:.0f} ms (target ≤)")
+    for r in training:
+        print(f"  training width={r['width']} batch={r['batch']}: {fmt_range(r['speedup'], 2)}× eager (target ≥ 1.4)")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"threads": threads, "model": source, "predict_flows": rows,
-                       "train_step_ms": step_s * 1e3, "batch": args.batch, "seq_len": args.seq_len}, f, indent=2)
+            json.dump({"torch": torch.__version__, "cores": os.cpu_count(), "inference": inference, "naive": naive,
+                       "startup_s": startup, "training": training}, f, indent=2)
 
 
 if __name__ == "__main__":

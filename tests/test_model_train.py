@@ -391,3 +391,35 @@ def test_tensorboard_logging_is_asked_for_and_needs_its_package(tmp_path, shards
     logged.clear()
     assert main(argv[:-1] + ["--steps", "3"]) == 0  # without the flag: no writer at all
     assert logged == []
+
+
+def test_ground_truth_drawn_up_front_equals_drawn_frame_by_frame():
+    """GroundTruthChooser.draw makes the same draws as the per-frame calls, so a compiled step
+    (which takes the drawn masks) trains on exactly the batches an eager one does."""
+    from vfmpc.model.cdna import GroundTruthChooser
+
+    torch.manual_seed(0)
+    model = CDNA(CONFIG)
+    images, states = torch.rand(6, SEQ, 3, SIZE, SIZE), torch.randn(6, SEQ, 3)
+    actions = torch.rand(6, SEQ - 1, 2) * 2 - 1
+    chooser = lambda: GroundTruthChooser(6, 30, 20.0, torch.Generator().manual_seed(5), torch.device("cpu"))
+    drawn = chooser().draw(SEQ)
+    assert drawn.shape == (SEQ - 2, 6) and 0 < int(drawn.sum()) < drawn.numel()
+    by_frame = model(images, states, actions, chooser())
+    up_front = model(images, states, actions, drawn)
+    for a, b in zip(by_frame, up_front):
+        assert torch.equal(a.image, b.image) and torch.equal(a.state, b.state)
+
+
+@pytest.mark.slow
+def test_compiled_training_follows_eager_training(tmp_path, train_set, val_set, monkeypatch):
+    """vfmpc train --compile: the same run to float rounding (losses and weights)."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    eager = train(tmp_path / "eager", CONFIG, settings(steps=4, val_every=100), train_set, val_set, progress=False)
+    compiled = train(tmp_path / "compiled", CONFIG, settings(steps=4, val_every=100, compile=True), train_set, val_set,
+                     progress=False)
+    assert compiled.step == eager.step == 4
+    assert compiled.last_loss == pytest.approx(eager.last_loss, rel=1e-3)
+    a, b = weights(tmp_path / "eager" / "model.pt"), weights(tmp_path / "compiled" / "model.pt")
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], atol=1e-4, rtol=1e-3, msg=k)

@@ -307,7 +307,7 @@ class CDNA(nn.Module):
         images: Tensor,
         states: Tensor,
         actions: Tensor,
-        ground_truth_mask: "GroundTruthChooser | None" = None,
+        ground_truth_mask: "GroundTruthChooser | Tensor | None" = None,
     ) -> list[StepOutput]:
         """Predict frames CONTEXT_FRAMES … L−1 of a sequence.
 
@@ -316,7 +316,10 @@ class CDNA(nn.Module):
         the context is not part of the planning interface) and its prediction is discarded;
         from frame 1 on each step t predicts frame t+1 from action t. Frames after the context
         are the model's own predictions, or the ground truth where `ground_truth_mask(t)`
-        (a bool tensor [B]) says so — scheduled sampling in training.
+        (a bool tensor [B]) says so — scheduled sampling in training. `ground_truth_mask` may
+        also be those masks drawn up front (``GroundTruthChooser.draw``): a bool tensor
+        [L − CONTEXT_FRAMES, B] whose row t − CONTEXT_FRAMES is frame t's; a compiled step
+        takes that form (no random draws inside the graph).
         Returns the L − CONTEXT_FRAMES predicted steps.
         """
         b, length = images.shape[:2]
@@ -335,7 +338,7 @@ class CDNA(nn.Module):
             if nxt < ctx:
                 image, state = images[:, nxt], states[:, nxt]
             elif ground_truth_mask is not None:
-                use_gt = ground_truth_mask(nxt)
+                use_gt = ground_truth_mask[nxt - ctx] if isinstance(ground_truth_mask, Tensor) else ground_truth_mask(nxt)
                 sel = use_gt.view(-1, 1, 1, 1)
                 image = torch.where(sel, images[:, nxt], out.image)
                 state = torch.where(use_gt.view(-1, 1), states[:, nxt], out.state)
@@ -364,6 +367,11 @@ class GroundTruthChooser:
         mask = torch.zeros(self.batch, dtype=torch.bool)
         mask[order[: self.num_ground_truth]] = True
         return mask.to(self.device)
+
+    def draw(self, length: int) -> Tensor:
+        """The masks of frames CONTEXT_FRAMES … length−1 at once, [length − CONTEXT_FRAMES, B]:
+        the same draws, in the same order, that calling this chooser frame by frame makes."""
+        return torch.stack([self(frame) for frame in range(CONTEXT_FRAMES, length)])
 
 
 def ground_truth_count(batch: int, iteration: int, k: float) -> int:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import dataclasses
 import hashlib
 import math
@@ -33,6 +34,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset
 
+from vfmpc.data.dataset import IMAGE_SCALE
 from vfmpc.errors import InputError, InputNotFoundError, user_input
 from vfmpc.files import atomic_write, write_json_atomic
 from vfmpc.model.cdna import (CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters,
@@ -86,6 +88,9 @@ class TrainSettings:
     # a pushed object is a few dozen of 4,096 pixels, and a plain L2 loss barely sees
     # whether the model moved it, which is all a pixel-goal planner asks of the model.
     motion_weight: float = 0.0
+    # torch.compile the forward pass and losses (inductor; the backward is compiled with it).
+    # Not a resume key: a run may be resumed with or without it (same numbers to float rounding).
+    compile: bool = False
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch", "checkpoint_every", "val_every"):
@@ -121,9 +126,14 @@ def global_batch_indices(step: int, num_items: int, global_batch: int, seed: int
     num_items // global_batch batches (the remainder of an epoch is skipped)."""
     per_epoch = num_items // global_batch
     epoch, offset = divmod(step, per_epoch)
+    return epoch_permutation(num_items, seed, epoch)[offset * global_batch : (offset + 1) * global_batch]
+
+
+@functools.lru_cache(maxsize=2)
+def epoch_permutation(num_items: int, seed: int, epoch: int) -> list[int]:
+    """The seeded item order of one epoch; kept, because every step of the epoch reads it."""
     gen = torch.Generator().manual_seed(derived_seed(seed, 1, epoch))
-    perm = torch.randperm(num_items, generator=gen)
-    return perm[offset * global_batch : (offset + 1) * global_batch].tolist()
+    return torch.randperm(num_items, generator=gen).tolist()
 
 
 class StepBatchSampler:
@@ -165,10 +175,44 @@ def rng_restore(state: dict[str, Any]) -> None:
 
 
 def to_batch(sample: dict[str, Any], device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    images = torch.as_tensor(sample["images"], dtype=torch.float32).to(device)
-    states = torch.as_tensor(sample["states"], dtype=torch.float32).to(device)
-    actions = torch.as_tensor(sample["actions"], dtype=torch.float32).to(device)
+    # non_blocking: the loader pins its batches for CUDA, so the copies overlap the step.
+    images = torch.as_tensor(sample["images"])
+    if images.dtype == torch.uint8:  # PushDataset.batch(uint8=True): convert where the step runs
+        # The float32 copy keeps the view's strides (frame-major, colour last in memory), which
+        # is the layout the per-item path has always given the model: same strides, same
+        # convolution algorithms, bit-identical training.
+        images = images.to(device, non_blocking=True).to(torch.float32).mul_(float(IMAGE_SCALE))
+    else:
+        images = images.to(device, torch.float32, non_blocking=True)
+    states = torch.as_tensor(sample["states"], dtype=torch.float32).to(device, non_blocking=True)
+    actions = torch.as_tensor(sample["actions"], dtype=torch.float32).to(device, non_blocking=True)
     return images, states, actions
+
+
+class TrainingLosses(torch.nn.Module):
+    """One training forward: the rollout under scheduled sampling, then (total, image, state)
+    losses. A module of its own so that ``vfmpc train --compile`` compiles the forward and
+    the losses as one graph; the ground-truth masks come drawn up front
+    (``GroundTruthChooser.draw``), so the graph holds no random draws."""
+
+    def __init__(self, net: torch.nn.Module, motion_weight: float, state_loss_weight: float, world: int = 1) -> None:
+        super().__init__()
+        self.net = net
+        self.motion_weight = motion_weight
+        self.state_loss_weight = state_loss_weight
+        self.world = world
+
+    def forward(self, images: torch.Tensor, states: torch.Tensor, actions: torch.Tensor,
+                ground_truth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        outputs = self.net(images, states, actions, ground_truth)
+        pred_images = torch.stack([o.image for o in outputs], dim=1)
+        pred_states = torch.stack([o.state for o in outputs], dim=1)
+        image_loss = torch.mean((pred_images - images[:, CONTEXT_FRAMES:]) ** 2)
+        state_loss = torch.mean((pred_states - states[:, CONTEXT_FRAMES:]) ** 2)
+        fit_loss = image_loss
+        if self.motion_weight > 0:
+            fit_loss = weighted_image_loss(pred_images, images, self.motion_weight, self.world)
+        return fit_loss + self.state_loss_weight * state_loss, image_loss, state_loss
 
 
 MOVED_THRESHOLD = 0.02  # per channel, images in [0, 1]: above render noise, below any real move
@@ -364,6 +408,7 @@ class TrainingRun:
     step: int = 0
     start_step: int = 0  # where this process started (a resumed run: the checkpoint's step)
     elapsed_before: float = 0.0  # training seconds of the runs before a resume
+    losses: torch.nn.Module | None = None  # TrainingLosses over `net`, compiled with settings.compile
 
 
 @dataclass(frozen=True)
@@ -412,6 +457,12 @@ def setup_run(
         _restore_checkpoint(run, out / CHECKPOINT_NAME)
     if ranks.active:
         run.net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    run.losses = TrainingLosses(run.net, settings.motion_weight, settings.state_loss_weight, ranks.world)
+    if settings.compile:
+        if ranks.main:
+            print("vfmpc train: compiling the training step (torch.compile; minutes on a 2-core CPU the first "
+                  "time, then from inductor's cache)", file=sys.stderr)
+        run.losses = torch.compile(run.losses)  # type: ignore[assignment]
     return run
 
 
@@ -446,15 +497,8 @@ def train_step(run: TrainingRun, images: torch.Tensor, states: torch.Tensor, act
         raise ValueError(f"dataset sequences have {images.shape[1]} frames, settings.seq_len is {settings.seq_len}")
     gen = torch.Generator().manual_seed(derived_seed(settings.seed, 2, run.step, run.ranks.rank))
     chooser = GroundTruthChooser(images.shape[0], run.step, settings.ss_k, gen, run.device)
-    outputs = run.net(images, states, actions, chooser)
-    pred_images = torch.stack([o.image for o in outputs], dim=1)
-    pred_states = torch.stack([o.state for o in outputs], dim=1)
-    image_loss = torch.mean((pred_images - images[:, CONTEXT_FRAMES:]) ** 2)
-    state_loss = torch.mean((pred_states - states[:, CONTEXT_FRAMES:]) ** 2)
-    fit_loss = image_loss
-    if settings.motion_weight > 0:
-        fit_loss = weighted_image_loss(pred_images, images, settings.motion_weight, run.ranks.world)
-    loss = fit_loss + settings.state_loss_weight * state_loss
+    losses = run.losses or TrainingLosses(run.net, settings.motion_weight, settings.state_loss_weight, run.ranks.world)
+    loss, image_loss, state_loss = losses(images, states, actions, chooser.draw(settings.seq_len))
     if not torch.isfinite(loss):
         raise FloatingPointError(f"non-finite loss at step {run.step}")
     run.optimiser.zero_grad(set_to_none=True)
@@ -542,8 +586,13 @@ def train(
                                                 "parameters": count_parameters(run.model)})
 
     sampler = StepBatchSampler(run.start_step, settings.steps, len(train_set), settings.batch, ranks.rank, ranks.world, settings.seed)  # type: ignore[arg-type]
-    loader = DataLoader(train_set, batch_sampler=sampler, num_workers=settings.workers,
-                        persistent_workers=False, pin_memory=dev.type == "cuda")
+    loader: Any
+    if settings.workers == 0 and hasattr(train_set, "batch"):
+        # One gather per batch, frames kept uint8 until they are on the device (PushDataset.batch).
+        loader = (train_set.batch(indices, uint8=True) for indices in sampler)  # type: ignore[attr-defined]
+    else:
+        loader = DataLoader(train_set, batch_sampler=sampler, num_workers=settings.workers,
+                            persistent_workers=False, pin_memory=dev.type == "cuda")
     bar = None
     if progress and ranks.main:
         from tqdm import tqdm
@@ -646,6 +695,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "instead of loading all images up front")
     parser.add_argument("--max-minutes", type=float, default=None, help="stop (with a checkpoint) after this much wall time")
     parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (unset: CUDA when available)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the training step (faster steps "
+                        "after a compile of minutes on a 2-core CPU, cached by inductor; see benches/model_speed.py)")
     parser.add_argument("--tensorboard", action="store_true",
                         help="also log the losses and validation scores to OUT/tensorboard "
                         "(needs pip install 'vfmpc[tensorboard]')")
@@ -668,7 +719,7 @@ def run(args: argparse.Namespace) -> int:
                 state_loss_weight=args.state_loss_weight, checkpoint_every=args.checkpoint_every,
                 val_every=args.val_every, val_sequences=args.val_sequences, workers=args.workers,
                 max_minutes=args.max_minutes, world_size=ranks.world, init_from=args.init,
-                motion_weight=args.motion_weight,
+                motion_weight=args.motion_weight, compile=args.compile,
             )
             choose_device(args.device)
             if args.tensorboard:  # before loading the data: fail fast without the package
