@@ -82,7 +82,9 @@ def bench_inference(nets: dict[str, CDNA], backends: list[str], threads: list[in
         for backend in backends:
             pred = VideoPredictor(net, device="cpu", backend=backend)
             built = pred.prepare(HORIZON, tuple(ms))
-            print(f"  {backend:>8} {width}: {'built in %.0f s' % built if built else 'from the cache'}", flush=True)
+            if pred.backend_for(HORIZON) != backend:
+                raise SystemExit(f"backend {backend} failed to build (see the warning above)")
+            print(f"  {backend:>8} {width}: {'built in %.0f s' % built if built else 'ready'}", flush=True)
             preds[(width, backend)] = pred
     rows = []
     for n in threads:

@@ -194,3 +194,24 @@ def test_artefact_backend_dna_flows_equal_eager(backend, cache):
         out = pred.predict_flows(images, states, actions)
     assert out.flows is not None and out.kernels is None
     assert_same_prediction(out, pred.predict_flows(images, states, actions, share_context=False))
+
+
+@pytest.mark.parametrize("command", [["eval", "--limit", "1"], ["demo", "--no-gif"], ["model-eval", "--tasks", "default"]])
+def test_cli_rejects_a_bad_backend_in_one_line(command, capsys, tmp_path):
+    from vfmpc.cli import main
+
+    extra = ["--json", str(tmp_path / "x.json")] if command[0] == "model-eval" else []
+    extra += ["--out", str(tmp_path / "demo")] if command[0] == "demo" else []
+    assert main([*command, *extra, "--backend", "turbo"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"vfmpc {command[0]}: error: backend must be one of auto, eager")
+
+
+def test_cli_names_the_missing_package(capsys, monkeypatch):
+    from vfmpc.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnxruntime" else real(name, *a))
+    assert main(["eval", "--limit", "1", "--backend", "onnx"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["vfmpc eval: error: backend 'onnx' needs the package onnxruntime: pip install 'vfmpc[onnx]'"]

@@ -423,3 +423,21 @@ def test_compiled_training_follows_eager_training(tmp_path, train_set, val_set, 
     a, b = weights(tmp_path / "eager" / "model.pt"), weights(tmp_path / "compiled" / "model.pt")
     for k in a:
         torch.testing.assert_close(b[k], a[k], atol=1e-4, rtol=1e-3, msg=k)
+
+
+def test_batched_windows_equal_the_collated_items(train_set):
+    """PushDataset.batch (the training loop's data path) gives exactly default_collate of the
+    items, also when the images travel as uint8 and are converted by to_batch."""
+    from vfmpc.model.train import to_batch
+
+    items = [3, 0, len(train_set) - 1, 3]
+    expected = torch.utils.data.default_collate([train_set[i] for i in items])
+    got = train_set.batch(items)
+    for key in ("images", "actions", "states"):
+        assert got[key].dtype == expected[key].dtype and torch.equal(got[key], expected[key]), key
+    raw = train_set.batch(items, uint8=True)
+    assert raw["images"].dtype == torch.uint8
+    images, states, actions = to_batch(raw, torch.device("cpu"))
+    assert torch.equal(images, expected["images"]) and torch.equal(states, expected["states"])
+    with pytest.raises(IndexError):
+        train_set.batch([len(train_set)])

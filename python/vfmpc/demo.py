@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from vfmpc.eval.harness import evaluate_suite
+from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
 from vfmpc.eval.methods import METHODS, parse_methods
 from vfmpc.eval.report import format_report
 from vfmpc.eval.tasks import TaskSuite, load_tasks
@@ -21,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="results", help="folder for demo.json, gifs/ and summary.png")
     parser.add_argument("--tasks", default="default", help="suite or task file")
     parser.add_argument("--checkpoint", default="default", help="model checkpoint ('default': the shipped one)")
+    add_model_arguments(parser)
     parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated methods (see vfmpc eval --help)")
     parser.add_argument("--repeats", type=int, default=1, help="episodes per task and method")
     parser.add_argument("--seed", type=int, default=0, help="seed of the controllers' sampling")
@@ -64,6 +66,8 @@ def run(args: argparse.Namespace) -> int:
             if args.limit < 1:
                 raise ValueError(f"limit: expected >= 1, got {args.limit}")
             suite = TaskSuite(suite.name, suite.image_size, suite.tasks[: args.limit], suite.description)
+        if any(m.kind == "visual_mpc" for m in methods):
+            check_model_arguments(args)
     except ValueError as exc:
         print(f"vfmpc demo: error: {exc}", file=sys.stderr)
         return 2
@@ -85,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
         json_path=out / "demo.json",
         on_episode=last_frames,
         progress=not args.quiet,
+        backend=args.backend,
+        device=args.device,
     )
     print()
     print(format_report(summary))

@@ -47,6 +47,10 @@ def split_shards(paths: list[Path], split: str, val_fraction: float) -> list[Pat
     return list(paths[:n - n_val])
 
 
+# uint8 frames times this are the float32 images in [0, 1]
+IMAGE_SCALE = np.float32(1.0 / 255.0)
+
+
 class PushDataset(Dataset):
     """Windows of ``seq_len`` consecutive frames from every episode of the shards in ``root``.
 
@@ -149,19 +153,38 @@ class PushDataset(Dataset):
     def __getitem__(self, item: int) -> dict[str, torch.Tensor]:
         if not -len(self) <= item < len(self):
             raise IndexError(f"index {item} out of range for {len(self)} windows")
+        frames, actions, states = self._window(item)
+        # numpy, not torch: small per-item ops in torch pay thread-pool overhead in loaders
+        images = np.multiply(frames.transpose(0, 3, 1, 2), IMAGE_SCALE, dtype=np.float32)
+        return {"images": torch.from_numpy(images), "actions": torch.from_numpy(actions.copy()),
+                "states": torch.from_numpy(states.copy())}
+
+    def _window(self, item: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """uint8 frames [L, h, w, 3], actions [L-1, A], states [L, S] of window `item` (views)."""
         shard_id, episode, start = (int(v) for v in self._index[item])
         window = slice(start, start + self.seq_len)
         if self._images is not None:
             frames = self._images[shard_id][episode, window]
         else:
             frames = self._read(shard_id, "images", (episode, window))
-        actions = self._actions[shard_id][episode, start:start + self.seq_len - 1]
-        states = self._states[shard_id][episode, window]
-        # numpy, not torch: small per-item ops in torch pay thread-pool overhead in loaders
-        images = np.multiply(frames.transpose(0, 3, 1, 2), np.float32(1.0 / 255.0),
-                             dtype=np.float32)
-        return {"images": torch.from_numpy(images), "actions": torch.from_numpy(actions.copy()),
-                "states": torch.from_numpy(states.copy())}
+        return frames, self._actions[shard_id][episode, start:start + self.seq_len - 1], self._states[shard_id][episode, window]
+
+    def batch(self, items: Any, uint8: bool = False) -> dict[str, torch.Tensor]:
+        """``default_collate([self[i] for i in items])`` in one pass: the frames are gathered as
+        uint8 and converted once, not converted per window and then copied again by the
+        stack. ``uint8=True`` leaves the images uint8 [B, L, 3, h, w] (a quarter of the bytes
+        to move to a GPU, a strided view here; ``images.float() * IMAGE_SCALE`` there gives the
+        same float32)."""
+        items = [int(i) for i in items]
+        for item in items:
+            if not -len(self) <= item < len(self):
+                raise IndexError(f"index {item} out of range for {len(self)} windows")
+        windows = [self._window(item) for item in items]
+        frames = np.stack([w[0] for w in windows]).transpose(0, 1, 4, 2, 3)  # [B, L, 3, h, w] view
+        # uint8: the transposed view; the conversion on the device writes it contiguous.
+        images = torch.from_numpy(frames) if uint8 else torch.from_numpy(np.multiply(frames, IMAGE_SCALE, dtype=np.float32))
+        return {"images": images, "actions": torch.from_numpy(np.stack([w[1] for w in windows])),
+                "states": torch.from_numpy(np.stack([w[2] for w in windows]))}
 
     def close(self) -> None:
         for f in self._files.values():

@@ -26,6 +26,7 @@ import numpy as np
 from vfmpc.errors import InputError
 from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
 from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
+from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
 from vfmpc.eval.tasks import BUILTIN_SUITES, TaskSuite, load_tasks
 from vfmpc.files import write_json_atomic
 
@@ -147,9 +148,12 @@ def evaluate_suite(
     resume: bool = True,
     progress: bool = True,
     on_episode: Callable[[str, dict, EpisodeTrace | None], None] | None = None,
+    backend: str = "auto",
+    device: str | None = None,
 ) -> dict[str, Any]:
     """The run behind ``vfmpc eval`` and ``vfmpc demo``: loads ``checkpoint`` if a method needs
-    the model, runs ``evaluate`` and returns the report's summary. With ``json_path`` the
+    the model (on `device` with inference `backend`, built before the first episode for each
+    visual-MPC horizon), runs ``evaluate`` and returns the report's summary. With ``json_path`` the
     episodes go to ``<json_path minus suffix>.partial.jsonl`` as they finish (a rerun resumes
     from them unless ``resume`` is false), and the summary is written to ``json_path``."""
     from vfmpc.eval.report import summarize
@@ -159,7 +163,11 @@ def evaluate_suite(
     if any(m.kind == "visual_mpc" for m in methods):
         from vfmpc.model import load_predictor
 
-        predictor = load_predictor(checkpoint)
+        predictor = load_predictor(checkpoint, device=device, backend=backend)
+        for spec in methods:
+            if spec.kind == "visual_mpc":
+                schedule = spec.schedule
+                predictor.prepare(schedule.horizon, (schedule.first_samples, schedule.replan_samples))
     partial = Path(json_path).with_suffix(".partial.jsonl") if json_path else None
     if partial is not None and not resume:
         partial.unlink(missing_ok=True)
@@ -198,6 +206,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="comma-separated methods (options in brackets, e.g. visual_mpc[cost=distance])",
     )
     parser.add_argument("--checkpoint", default="default", help="model checkpoint path, or 'default'")
+    add_model_arguments(parser)
     parser.add_argument("--repeats", type=int, default=1, help="episodes per task and method")
     parser.add_argument("--seed", type=int, default=0, help="seed of the controllers' sampling (with --compare: of the bootstrap)")
     parser.add_argument("--json", default=None, help="write the results JSON here")
@@ -331,6 +340,8 @@ def run(args: argparse.Namespace) -> int:
             if args.limit < 1:
                 raise ValueError(f"limit: expected >= 1, got {args.limit}")
             suite = TaskSuite(suite.name, suite.image_size, suite.tasks[: args.limit], suite.description)
+        if any(m.kind == "visual_mpc" for m in methods):
+            check_model_arguments(args)
     except ValueError as exc:
         print(f"vfmpc eval: error: {exc}", file=sys.stderr)
         return 2
@@ -345,6 +356,8 @@ def run(args: argparse.Namespace) -> int:
         json_path=args.json,
         resume=not args.no_resume,
         progress=not args.quiet,
+        backend=args.backend,
+        device=args.device,
     )
     print(format_report(summary))
     if args.json:

@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader, Subset
 
 from vfmpc.errors import InputError, user_input
 from vfmpc.files import write_json_atomic
+from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
 from vfmpc.eval.tasks import BUILTIN_SUITES
 from vfmpc.model.cdna import CDNA, CONTEXT_FRAMES
 from vfmpc.model.checkpoint import load_model
@@ -150,7 +151,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="which shards of --data to score (train's split, 10%% of the shards held out)")
     parser.add_argument("--max-sequences", type=int, default=None, help="score only the first N sequences")
     parser.add_argument("--batch", type=int, default=32, help="sequences per forward pass")
-    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:1 … (unset: CUDA when available)")
+    add_model_arguments(parser)  # --backend: the predictor of --tasks (--data scores the training rollout)
     parser.add_argument("--quiet", "--no-progress", action="store_true", help="no progress bar")
 
 
@@ -172,7 +173,7 @@ def _run_motion(args: argparse.Namespace, horizon: int) -> int:
     if args.rank_actions != 0 and args.rank_actions < 2:
         raise InputError(f"--rank-actions: expected 0 (off) or at least 2 points per axis, got {args.rank_actions}")
     suite = load_tasks(args.tasks)
-    predictors = {c: load_predictor(c, device=args.device) for c in checkpoints}
+    predictors = {c: load_predictor(c, device=args.device, backend=args.backend) for c in checkpoints}
     progress = not args.quiet
     windows = record_rollouts(suite, horizon=horizon, speed=args.rollout_speed, action_grid=args.rank_actions,
                               progress=progress)
@@ -204,6 +205,11 @@ def run(args: argparse.Namespace) -> int:
     if args.max_sequences is not None and args.max_sequences < 1:
         raise InputError(f"--max-sequences must be positive, got {args.max_sequences}")
     if args.tasks is not None:
+        try:
+            check_model_arguments(args)
+        except ValueError as exc:
+            print(f"vfmpc model-eval: error: {exc}", file=sys.stderr)
+            return 2
         return _run_motion(args, horizons[0])
     seq_len = CONTEXT_FRAMES + max(horizons)
     frames = frames_per_episode(args.data, "--data")

@@ -14,6 +14,7 @@ import json
 import os
 import platform
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -70,7 +71,9 @@ def build_atomically(path: Path, build: Callable[[Path], None]) -> None:
     """Run ``build(tmp)`` into a temporary file beside `path`, then rename it into place, so
     that a killed build never leaves a truncated artefact under the final name."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_abandoned_builds(path.parent)
+    # The temporary name keeps the suffix: some writers insist on it (AOTInductor's ".pt2").
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -78,6 +81,19 @@ def build_atomically(path: Path, build: Callable[[Path], None]) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+ABANDONED_AFTER_S = 6 * 3600  # no build takes this long: such a temporary file is a killed build's
+
+
+def remove_abandoned_builds(folder: Path) -> None:
+    now = time.time()
+    for tmp in folder.glob(".*.tmp*"):
+        try:
+            if now - tmp.stat().st_mtime > ABANDONED_AFTER_S:
+                tmp.unlink()
+        except OSError:  # removed meanwhile by another process
+            pass
 
 
 def discard(path: Path) -> None:

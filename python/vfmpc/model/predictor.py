@@ -139,6 +139,11 @@ class VideoPredictor:
         """The backend that runs predict_flows now ("auto" resolved)."""
         return self._backend.name
 
+    def backend_for(self, horizon: int) -> str:
+        """The backend that serves `horizon`-step rollouts: ``backend``, or "eager" where its
+        build or run failed for that horizon."""
+        return "eager" if (self._backend.name, horizon) in self._failed else self._backend.name
+
     def prepare(self, horizon: int, samples: tuple[int, ...] = ()) -> float:
         """Load or build what the backend needs for `horizon`-step rollouts now, so that the
         first plan does not pay for it (every M is served; `samples` only names the planner's
