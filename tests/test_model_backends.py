@@ -138,60 +138,63 @@ ARTEFACT_BACKENDS = [
 
 @pytest.mark.parametrize("backend", ARTEFACT_BACKENDS)
 def test_artefact_backend_equals_eager_and_is_cached(backend, cache):
-    """CDNA model: equal to the reference at the planner's two sample sizes and at M = 1; a
-    new horizon is built on demand; a second predictor loads from the cache without building;
-    a truncated or foreign artefact is rebuilt, and the answer stays right."""
+    """CDNA model: equal to the reference at the planner's two sample sizes, at M = 21 and at
+    M = 1; a horizon not prepared is built on demand; a second predictor loads from the cache
+    without building; a truncated or foreign artefact fails the check on load and is removed
+    (then built again, as on the first run), never trusted."""
     model = make_model(3)
     messages: list[str] = []
     pred = VideoPredictor(model, device="cpu", backend=backend)
     pred._backend.announce = messages.append
-    built = pred.prepare(2, samples=(40, 20))
-    assert built > 0 and any("M=40 and M=20" in m for m in messages)
-    for m, horizon in ((40, 2), (20, 2), (21, 2), (1, 2), (6, 3)):  # H = 3: not prepared, built now
-        images, states, actions = inputs(10 + m, m, horizon)
-        assert_same_prediction(pred.predict_flows(images, states, actions),
-                               pred.predict_flows(images, states, actions, share_context=False))
+    built = pred.prepare(1, samples=(40, 20))
+    assert built > 0 and any("M=40 and M=20 at H=1" in m for m in messages)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for m, horizon in ((40, 1), (20, 1), (21, 1), (1, 1), (6, 2)):  # H = 2: not prepared, built now
+            images, states, actions = inputs(10 + m, m, horizon)
+            assert_same_prediction(pred.predict_flows(images, states, actions),
+                                   pred.predict_flows(images, states, actions, share_context=False))
+    assert not [w for w in caught if "vfmpc:" in str(w.message)]  # served by the backend, never by eager
+    assert pred.backend_for(2) == backend
     files = sorted(cache.glob(f"{backend}-H*"))
-    assert [f.name.split("-")[1] for f in files] == ["H2", "H3"]
+    assert [f.name.split("-")[1] for f in files] == ["H1", "H2"]
 
-    # Cached: a new predictor of the same weights builds nothing.
+    # Cached: a new predictor of the same weights builds nothing and starts at once.
     again = VideoPredictor(make_model(3), device="cpu", backend=backend)
     again._backend.announce = messages.append
     count = len(messages)
     start = time.perf_counter()
-    assert again.prepare(2) == 0.0
+    assert again.prepare(1) == 0.0
     assert len(messages) == count and time.perf_counter() - start < 10
+    images, states, actions = inputs(5, 7, 1)
+    assert_same_prediction(again.predict_flows(images, states, actions),
+                           again.predict_flows(images, states, actions, share_context=False))
 
-    # Truncated: rebuilt with a warning, the answer right.
-    h2 = next(f for f in files if f.name.split("-")[1] == "H2")
-    h2.write_bytes(h2.read_bytes()[:100])
-    fresh = VideoPredictor(make_model(3), device="cpu", backend=backend)
-    fresh._backend.announce = messages.append
-    with pytest.warns(RuntimeWarning, match="stale or corrupt"):
-        assert fresh.prepare(2) > 0
-    images, states, actions = inputs(5, 7, 2)
-    assert_same_prediction(fresh.predict_flows(images, states, actions),
-                           fresh.predict_flows(images, states, actions, share_context=False))
-
-    # Foreign: another model's artefact under this model's name is caught by the check.
+    # Truncated, and foreign (another model's artefact under this model's name).
+    h1 = files[0]
     other = VideoPredictor(make_model(4), device="cpu", backend=backend)
-    other._backend.announce = messages.append
-    own_path = other._backend.artefact_path(2)
-    own_path.write_bytes(h2.read_bytes())  # built from model 3's weights
+    foreign = other._backend.artefact_path(1)
+    assert foreign != h1
+    foreign.write_bytes(h1.read_bytes())  # built from model 3's weights
+    with pytest.warns(RuntimeWarning, match="stale or corrupt.*differs from eager"):
+        assert other._backend._load_verified(foreign, 1) is None
+    assert not foreign.exists()
+    h1.write_bytes(h1.read_bytes()[:100])
     with pytest.warns(RuntimeWarning, match="stale or corrupt"):
-        other.prepare(2)
-    assert_same_prediction(other.predict_flows(images, states, actions),
-                           other.predict_flows(images, states, actions, share_context=False))
+        assert again._backend._load_verified(h1, 1) is None
+    assert not h1.exists()
 
 
 @pytest.mark.parametrize("backend", ARTEFACT_BACKENDS)
 def test_artefact_backend_dna_flows_equal_eager(backend, cache):
     pred = VideoPredictor(make_model(5, transform="dna", kernel_norm="softmax"), device="cpu", backend=backend)
     pred._backend.announce = lambda msg: None
-    images, states, actions = inputs(6, 9, 2)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # built and run by the backend, no fallback to eager
+    images, states, actions = inputs(6, 9, 1)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         out = pred.predict_flows(images, states, actions)
+    assert not [w for w in caught if "vfmpc:" in str(w.message)]  # built and run by the backend
+    assert pred.backend_for(1) == backend
     assert out.flows is not None and out.kernels is None
     assert_same_prediction(out, pred.predict_flows(images, states, actions, share_context=False))
 

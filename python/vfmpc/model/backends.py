@@ -17,7 +17,10 @@ again, so a stale, foreign or truncated file costs a rebuild, never a wrong answ
 """
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
+import logging
 import os
 import shutil
 import sys
@@ -35,8 +38,10 @@ from vfmpc.model.rollout import FlowRollout, output_names
 
 BACKENDS = ("eager", "compiled", "onnx")
 BACKEND_CHOICES = ("auto", *BACKENDS)
-# What "auto" tries, fastest first (benches/model_speed.py on the 2-core VM, docs/ARCHITECTURE.md).
-AUTO_ORDER = ("compiled", "eager")
+# What "auto" tries, in order. benches/model_speed.py on the shared 2-core VM: at 1 thread (how
+# vfmpc runs there) compiled beat eager 1.2-1.6x and ONNX Runtime lost (0.6x); at 2 threads
+# under other jobs' load ONNX Runtime's own thread pool won (README, "Model speed").
+AUTO_ORDER = ("compiled", "onnx", "eager")
 BACKEND_ENV = "VFMPC_BACKEND"
 # A built artefact must reproduce eager's outputs this closely (float32, same operator).
 VERIFY_ATOL = 1e-4
@@ -221,7 +226,7 @@ class CompiledBackend(ArtefactBackend):
     name = "compiled"
     suffix = ".pt2"
     verb = "compiling"
-    typical_build_s = 200
+    typical_build_s = 250
 
     def build(self, path: Path, horizon: int) -> None:
         # Inductor's own cache under ours, so a rebuild of the same graph reuses compiled kernels.
@@ -243,7 +248,7 @@ class OnnxBackend(ArtefactBackend):
     name = "onnx"
     suffix = ".onnx"
     verb = "exporting"
-    typical_build_s = 30
+    typical_build_s = 150
 
     def versions(self) -> dict[str, str]:
         import onnxruntime
@@ -254,7 +259,16 @@ class OnnxBackend(ArtefactBackend):
         import onnx
 
         program = self._export(horizon)
-        onnx_program = torch.onnx.export(program, dynamo=True, optimize=True, verbose=False)
+        # The exporter narrates each stage on stdout and logs that torchvision is absent; the
+        # user is told once what is being built (prepare), not that.
+        onnx_logger = logging.getLogger("torch.onnx")
+        level = onnx_logger.level
+        onnx_logger.setLevel(logging.ERROR)
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):
+                onnx_program = torch.onnx.export(program, dynamo=True, optimize=True, verbose=False)
+        finally:
+            onnx_logger.setLevel(level)
         onnx.save(onnx_program.model_proto, str(path))
 
     def load(self, path: Path) -> Runner:
