@@ -98,13 +98,21 @@ class EagerBackend:
             return _numpy_outputs(self.rollout(context_images, context_states, actions))
 
 
-def verification_inputs(model: torch.nn.Module, horizon: int, device: torch.device) -> tuple[torch.Tensor, ...]:
-    """Seeded random context and 3 action sequences (M = 3: not a size export special-cases)."""
+# Sample counts every artefact is checked at: small and odd, neither the export's example (40)
+# nor a size the exporter special-cases (0, 1).
+VERIFY_SAMPLES = (2, 5)
+
+
+def verification_inputs(model: torch.nn.Module, horizon: int, samples: int,
+                        device: torch.device) -> tuple[torch.Tensor, ...]:
+    """Seeded random context frames (made the way predict_flows makes them, from uint8) and
+    `samples` action sequences."""
     cfg = model.config
-    gen = torch.Generator().manual_seed(1234 + horizon)
-    images = torch.rand(CONTEXT_FRAMES, 3, cfg.image_size, cfg.image_size, generator=gen)
+    gen = torch.Generator().manual_seed(1234 + horizon + samples)
+    frames = torch.randint(0, 256, (CONTEXT_FRAMES, cfg.image_size, cfg.image_size, 3), generator=gen, dtype=torch.uint8)
+    images = frames.permute(0, 3, 1, 2).float().div_(255.0)
     states = torch.randn(CONTEXT_FRAMES, cfg.state_dim, generator=gen)
-    actions = torch.rand(3, horizon, cfg.action_dim, generator=gen) * 2 - 1
+    actions = torch.rand(samples, horizon, cfg.action_dim, generator=gen) * 2 - 1
     return images.to(device), states.to(device), actions.to(device)
 
 
@@ -149,24 +157,32 @@ class ArtefactBackend:
         return cache_root() / f"{self.name}-H{horizon}-{key}{self.suffix}"
 
     def example_inputs(self, horizon: int, samples: int = 40) -> tuple[torch.Tensor, ...]:
-        images, states, _ = verification_inputs(self.rollout.model, horizon, self.device)
-        return images, states, torch.zeros(samples, horizon, self.rollout.model.config.action_dim, device=self.device)
+        images, states, actions = verification_inputs(self.rollout.model, horizon, samples, self.device)
+        return images.contiguous(), states, actions
 
     def verify(self, runner: Runner, horizon: int) -> str | None:
-        """None if `runner` reproduces eager on seeded random inputs, else what differs."""
-        inputs = verification_inputs(self.rollout.model, horizon, self.device)
-        with torch.inference_mode():
-            expected = _numpy_outputs(self.reference(*inputs))
-        got = runner(*inputs)
-        if len(got) != len(expected):
-            return f"{len(got)} outputs, expected {len(expected)}"
-        for name, a, b in zip(output_names(self.rollout.model), got, expected):
-            if a.shape != b.shape:
-                return f"{name} has shape {a.shape}, expected {b.shape}"
-            err = float(np.max(np.abs(a - b))) if a.size else 0.0
-            if not err <= VERIFY_ATOL:
-                return f"{name} differs from eager by {err:.3g}"
+        """None if `runner` reproduces eager on seeded random inputs at each of
+        VERIFY_SAMPLES, else what differs."""
+        for samples in VERIFY_SAMPLES:
+            inputs = verification_inputs(self.rollout.model, horizon, samples, self.device)
+            with torch.inference_mode():
+                expected = _numpy_outputs(self.reference(*inputs))
+            got = self._run(runner, *inputs)
+            if len(got) != len(expected):
+                return f"{len(got)} outputs, expected {len(expected)}"
+            for name, a, b in zip(output_names(self.rollout.model), got, expected):
+                if a.shape != b.shape:
+                    return f"{name} has shape {a.shape}, expected {b.shape} at M={samples}"
+                err = float(np.max(np.abs(a - b))) if a.size else 0.0
+                if not err <= VERIFY_ATOL:
+                    return f"{name} differs from eager by {err:.3g} at M={samples}"
         return None
+
+    @staticmethod
+    def _run(runner: Runner, *inputs: torch.Tensor) -> Outputs:
+        # Compiled code assumes the strides it was traced with (contiguous): a permuted view
+        # (predict_flows' context frames) would be read wrongly, not rejected.
+        return runner(*(t.contiguous() for t in inputs))
 
     def _load_verified(self, path: Path, horizon: int) -> Runner | None:
         try:
@@ -212,7 +228,7 @@ class ArtefactBackend:
     def __call__(self, context_images: torch.Tensor, context_states: torch.Tensor, actions: torch.Tensor) -> Outputs:
         horizon = int(actions.shape[1])
         self.prepare(horizon, (int(actions.shape[0]),))
-        return self.runners[horizon](context_images, context_states, actions)
+        return self._run(self.runners[horizon], context_images, context_states, actions)
 
     def _export(self, horizon: int) -> torch.export.ExportedProgram:
         samples = torch.export.Dim("M", min=1, max=MAX_SAMPLES)
@@ -235,11 +251,20 @@ class CompiledBackend(ArtefactBackend):
         torch._inductor.aoti_compile_and_package(program, package_path=str(path), inductor_configs={"freezing": True})
 
     def load(self, path: Path) -> Runner:
-        compiled = torch._inductor.aoti_load_package(str(path))
+        # The package's C++ loader directly: torch._inductor.aoti_load_package wraps the same
+        # loader but first imports all of inductor (6 s of a 10-s start-up on the loaded VM).
+        loader_class = getattr(getattr(torch._C, "_aoti", None), "AOTIModelPackageLoader", None)
+        if loader_class is None:  # a torch without it: the public, slower-to-import way
+            compiled = torch._inductor.aoti_load_package(str(path))
+            call = lambda *inputs: compiled(*inputs)  # noqa: E731
+        else:
+            index = -1 if self.device.type == "cpu" else (self.device.index or 0)
+            loader = loader_class(str(path), "model", False, 1, index)
+            call = lambda *inputs: loader.run(list(inputs))  # noqa: E731
 
         def run(context_images: torch.Tensor, context_states: torch.Tensor, actions: torch.Tensor) -> Outputs:
             with torch.inference_mode():
-                return _numpy_outputs(compiled(context_images, context_states, actions))
+                return _numpy_outputs(call(context_images, context_states, actions))
 
         return run
 
