@@ -433,11 +433,13 @@ def test_batched_windows_equal_the_collated_items(train_set):
     items = [3, 0, len(train_set) - 1, 3]
     expected = torch.utils.data.default_collate([train_set[i] for i in items])
     got = train_set.batch(items)
-    for key in ("images", "actions", "states"):
+    for key in ("images", "actions", "states"):  # the values and the memory layout (it picks conv algorithms)
         assert got[key].dtype == expected[key].dtype and torch.equal(got[key], expected[key]), key
+        assert got[key].stride() == expected[key].stride(), key
     raw = train_set.batch(items, uint8=True)
     assert raw["images"].dtype == torch.uint8
     images, states, actions = to_batch(raw, torch.device("cpu"))
     assert torch.equal(images, expected["images"]) and torch.equal(states, expected["states"])
+    assert images.stride() == expected["images"].stride()
     with pytest.raises(IndexError):
         train_set.batch([len(train_set)])

@@ -181,7 +181,7 @@ class PushDataset(Dataset):
                 raise IndexError(f"index {item} out of range for {len(self)} windows")
         windows = [self._window(item) for item in items]
         frames = np.stack([w[0] for w in windows]).transpose(0, 1, 4, 2, 3)  # [B, L, 3, h, w] view
-        # uint8: the transposed view; the conversion on the device writes it contiguous.
+        # Both keep the transposed memory order __getitem__'s images have (colour last in memory).
         images = torch.from_numpy(frames) if uint8 else torch.from_numpy(np.multiply(frames, IMAGE_SCALE, dtype=np.float32))
         return {"images": images, "actions": torch.from_numpy(np.stack([w[1] for w in windows])),
                 "states": torch.from_numpy(np.stack([w[2] for w in windows]))}
