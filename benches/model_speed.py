@@ -186,7 +186,9 @@ def main() -> None:
     parser.add_argument("--train-batches", default="16,32")
     parser.add_argument("--train-threads", type=int, default=2)
     parser.add_argument("--seq-len", type=int, default=10, help="training sequence length (vfmpc train's default)")
+    parser.add_argument("--train-widths", default="¼,½", help="which of the two models to time training for")
     parser.add_argument("--skip-training", action="store_true")
+    parser.add_argument("--skip-inference", action="store_true", help="training only (its compiles take minutes each)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     threads = [int(t) for t in args.threads.split(",")]
@@ -195,31 +197,35 @@ def main() -> None:
     nets = models(args.checkpoint)
     print(f"vfmpc model speed: torch {torch.__version__}, {os.cpu_count()} cores, backends {', '.join(backends)}; "
           f"times in ms, median [range] over {args.rounds} alternating rounds", flush=True)
-    print("inference (predict_flows, H=3):", flush=True)
-    inference = bench_inference(nets, backends, threads, ms, args.rounds, args.repeats)
-    torch.set_num_threads(threads[-1])
-    naive = bench_naive(next(iter(nets.values())), args.rounds, args.repeats)
-    print(f"shared context vs naive batch (eager, M=20, {threads[-1]} threads): {fmt_range(naive['shared_ms'])} vs "
-          f"{fmt_range(naive['naive_ms'])} ms", flush=True)
-    startup = {b: bench_startup(args.checkpoint, b) for b in backends if b != "eager"}
-    for b, s in startup.items():
-        print(f"start-up from the cache ({b}): load_predictor + prepare = {s:.1f} s", flush=True)
+    inference, naive, startup = [], {}, {}
+    if not args.skip_inference:
+        print("inference (predict_flows, H=3):", flush=True)
+        inference = bench_inference(nets, backends, threads, ms, args.rounds, args.repeats)
+        torch.set_num_threads(threads[-1])
+        naive = bench_naive(next(iter(nets.values())), args.rounds, args.repeats)
+        print(f"shared context vs naive batch (eager, M=20, {threads[-1]} threads): {fmt_range(naive['shared_ms'])} vs "
+              f"{fmt_range(naive['naive_ms'])} ms", flush=True)
+        startup = {b: bench_startup(args.checkpoint, b) for b in backends if b != "eager"}
+        for b, s in startup.items():
+            print(f"start-up from the cache ({b}): load_predictor + prepare = {s:.1f} s", flush=True)
     training = []
     if not args.skip_training:
         print(f"training step ({args.train_threads} threads):", flush=True)
-        training = bench_training(nets, [int(b) for b in args.train_batches.split(",")], args.seq_len,
+        chosen = {name: net for name, net in nets.items() if name[0] in args.train_widths.split(",")}
+        training = bench_training(chosen, [int(b) for b in args.train_batches.split(",")], args.seq_len,
                                   args.train_threads, args.rounds, max(1, args.repeats - 1))
 
     print("\ntargets:")
-    shipped, half = list(nets)
-    best = {}
-    for r in inference:
-        if r["threads"] == max(threads) and r["M"] == 20:
-            best[(r["width"], r["backend"])] = statistics.median(r["ms"])
-            if r["width"] == shipped and r["backend"] != "eager":
-                print(f"  shipped replan M=20 {r['backend']}: {fmt_range(r['speedup_vs_eager'], 2)}× eager (target ≥ 2)")
-    fastest_half = min(v for (w, _), v in best.items() if w == half)
-    print(f"  ½ width fastest {fastest_half:.0f} ms vs ¼ width eager {best[(shipped, 'eager')]:.0f} ms (target ≤)")
+    if inference:
+        shipped, half = list(nets)
+        best = {}
+        for r in inference:
+            if r["threads"] == max(threads) and r["M"] == 20:
+                best[(r["width"], r["backend"])] = statistics.median(r["ms"])
+                if r["width"] == shipped and r["backend"] != "eager":
+                    print(f"  shipped replan M=20 {r['backend']}: {fmt_range(r['speedup_vs_eager'], 2)}× eager (target ≥ 2)")
+        fastest_half = min(v for (w, _), v in best.items() if w == half)
+        print(f"  ½ width fastest {fastest_half:.0f} ms vs ¼ width eager {best[(shipped, 'eager')]:.0f} ms (target ≤)")
     for r in training:
         print(f"  training width={r['width']} batch={r['batch']}: {fmt_range(r['speedup'], 2)}× eager (target ≥ 1.4)")
     if args.json:
