@@ -412,12 +412,14 @@ def test_ground_truth_drawn_up_front_equals_drawn_frame_by_frame():
 
 
 @pytest.mark.slow
-def test_compiled_training_follows_eager_training(tmp_path, train_set, val_set, monkeypatch):
+def test_compiled_training_follows_eager_training(tmp_path, shards, monkeypatch):
     """vfmpc train --compile: the same run to float rounding (losses and weights)."""
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
-    eager = train(tmp_path / "eager", CONFIG, settings(steps=4, val_every=100), train_set, val_set, progress=False)
-    compiled = train(tmp_path / "compiled", CONFIG, settings(steps=4, val_every=100, compile=True), train_set, val_set,
-                     progress=False)
+    # Three-frame windows (one predicted step): the smallest graph, the shortest compile.
+    short = PushDataset(shards, 3, split="train", val_fraction=0.25, in_memory=True)
+    eager = train(tmp_path / "eager", CONFIG, settings(steps=4, seq_len=3, val_every=100), short, None, progress=False)
+    compiled = train(tmp_path / "compiled", CONFIG, settings(steps=4, seq_len=3, val_every=100, compile=True), short,
+                     None, progress=False)
     assert compiled.step == eager.step == 4
     assert compiled.last_loss == pytest.approx(eager.last_loss, rel=1e-3)
     a, b = weights(tmp_path / "eager" / "model.pt"), weights(tmp_path / "compiled" / "model.pt")
