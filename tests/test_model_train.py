@@ -391,3 +391,57 @@ def test_tensorboard_logging_is_asked_for_and_needs_its_package(tmp_path, shards
     logged.clear()
     assert main(argv[:-1] + ["--steps", "3"]) == 0  # without the flag: no writer at all
     assert logged == []
+
+
+def test_ground_truth_drawn_up_front_equals_drawn_frame_by_frame():
+    """GroundTruthChooser.draw makes the same draws as the per-frame calls, so a compiled step
+    (which takes the drawn masks) trains on exactly the batches an eager one does."""
+    from vfmpc.model.cdna import GroundTruthChooser
+
+    torch.manual_seed(0)
+    model = CDNA(CONFIG)
+    images, states = torch.rand(6, SEQ, 3, SIZE, SIZE), torch.randn(6, SEQ, 3)
+    actions = torch.rand(6, SEQ - 1, 2) * 2 - 1
+    chooser = lambda: GroundTruthChooser(6, 30, 20.0, torch.Generator().manual_seed(5), torch.device("cpu"))
+    drawn = chooser().draw(SEQ)
+    assert drawn.shape == (SEQ - 2, 6) and 0 < int(drawn.sum()) < drawn.numel()
+    by_frame = model(images, states, actions, chooser())
+    up_front = model(images, states, actions, drawn)
+    for a, b in zip(by_frame, up_front):
+        assert torch.equal(a.image, b.image) and torch.equal(a.state, b.state)
+
+
+@pytest.mark.slow
+def test_compiled_training_follows_eager_training(tmp_path, shards, monkeypatch):
+    """vfmpc train --compile: the same run to float rounding (losses and weights)."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    # Three-frame windows (one predicted step): the smallest graph, the shortest compile.
+    short = PushDataset(shards, 3, split="train", val_fraction=0.25, in_memory=True)
+    eager = train(tmp_path / "eager", CONFIG, settings(steps=4, seq_len=3, val_every=100), short, None, progress=False)
+    compiled = train(tmp_path / "compiled", CONFIG, settings(steps=4, seq_len=3, val_every=100, compile=True), short,
+                     None, progress=False)
+    assert compiled.step == eager.step == 4
+    assert compiled.last_loss == pytest.approx(eager.last_loss, rel=1e-3)
+    a, b = weights(tmp_path / "eager" / "model.pt"), weights(tmp_path / "compiled" / "model.pt")
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], atol=1e-4, rtol=1e-3, msg=k)
+
+
+def test_batched_windows_equal_the_collated_items(train_set):
+    """PushDataset.batch (the training loop's data path) gives exactly default_collate of the
+    items, also when the images travel as uint8 and are converted by to_batch."""
+    from vfmpc.model.train import to_batch
+
+    items = [3, 0, len(train_set) - 1, 3]
+    expected = torch.utils.data.default_collate([train_set[i] for i in items])
+    got = train_set.batch(items)
+    for key in ("images", "actions", "states"):  # the values and the memory layout (it picks conv algorithms)
+        assert got[key].dtype == expected[key].dtype and torch.equal(got[key], expected[key]), key
+        assert got[key].stride() == expected[key].stride(), key
+    raw = train_set.batch(items, uint8=True)
+    assert raw["images"].dtype == torch.uint8
+    images, states, actions = to_batch(raw, torch.device("cpu"))
+    assert torch.equal(images, expected["images"]) and torch.equal(states, expected["states"])
+    assert images.stride() == expected["images"].stride()
+    with pytest.raises(IndexError):
+        train_set.batch([len(train_set)])
