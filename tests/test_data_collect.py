@@ -15,6 +15,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from vfmpc.data import shards as shard_io
 from vfmpc.data.collect import CollectConfig, collect, motion_share
+from vfmpc.files import TEMP_MARK
 
 SMALL = CollectConfig(episodes=4, steps=4, seed=3, image_size=32, episodes_per_shard=1)
 
@@ -41,7 +42,7 @@ def assert_same_collection(a: Path, b: Path) -> None:
 
 
 def leftovers(root: Path) -> list:
-    return [p.name for p in root.iterdir() if shard_io.TEMP_MARK in p.name]
+    return [p.name for p in root.iterdir() if TEMP_MARK in p.name]
 
 
 def test_shard_layout(tmp_path):

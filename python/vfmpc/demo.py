@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vfmpc.eval.harness import evaluate_suite
-from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
+from vfmpc.eval.harness import check_run_arguments, evaluate_suite
+from vfmpc.eval.model_options import add_model_arguments
 from vfmpc.eval.methods import METHODS, parse_methods
 from vfmpc.eval.report import format_report
-from vfmpc.eval.tasks import TaskSuite, load_tasks
+from vfmpc.eval.tasks import load_tasks
 
 __all__ = ["add_arguments", "run"]
 
@@ -60,14 +60,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         suite = load_tasks(args.tasks)
         methods = parse_methods(args.methods)
-        if args.repeats < 1:
-            raise ValueError(f"repeats: expected >= 1, got {args.repeats}")
-        if args.limit is not None:
-            if args.limit < 1:
-                raise ValueError(f"limit: expected >= 1, got {args.limit}")
-            suite = TaskSuite(suite.name, suite.image_size, suite.tasks[: args.limit], suite.description)
-        if any(m.kind == "visual_mpc" for m in methods):
-            check_model_arguments(args)
+        suite = check_run_arguments(args, suite, methods)
     except ValueError as exc:
         print(f"vfmpc demo: error: {exc}", file=sys.stderr)
         return 2

@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
-__all__ = ["TEMP_MARK", "temporary_name", "atomic_write", "write_text_atomic", "write_json_atomic",
+__all__ = ["TEMP_MARK", "read_resume_rows", "temporary_name", "atomic_write", "write_text_atomic", "write_json_atomic",
            "list_finished", "remove_stale_temporaries"]
 
 # Marks a write in progress; a folder scan skips such names and may delete stale ones.
@@ -97,3 +97,20 @@ def remove_stale_temporaries(folder: str | os.PathLike[str], patterns: tuple[str
     for p in stale:
         p.unlink(missing_ok=True)
     return stale
+
+
+def read_resume_rows(path: str | os.PathLike[str] | None, key: str) -> list[dict]:
+    """The rows of a JSON-lines resume file (one finished job a line, appended as it ends)
+    that an earlier run with the same ``key`` wrote; a line cut short by a kill is skipped.
+    No file (or no ``path``): no rows."""
+    if path is None or not Path(path).exists():
+        return []
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut short by the kill
+        if isinstance(row, dict) and row.get("key") == key:
+            rows.append(row)
+    return rows

@@ -46,7 +46,7 @@ import numpy as np
 
 from vfmpc import files
 from vfmpc.errors import InputError
-from vfmpc.files import TEMP_MARK, atomic_write
+from vfmpc.files import atomic_write
 
 FORMAT_VERSION = 2
 # Formats this vfmpc reads; 1 is format 2 without checksums (vlen-string scenes).

@@ -28,8 +28,8 @@ from vfmpc.errors import InputError
 from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
 from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
 from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
-from vfmpc.eval.tasks import BUILTIN_SUITES, TaskSuite, load_tasks
-from vfmpc.files import write_json_atomic
+from vfmpc.eval.tasks import BUILTIN_SUITES, TaskSuite, first_tasks, load_tasks
+from vfmpc.files import read_resume_rows, write_json_atomic
 
 __all__ = ["evaluate", "evaluate_suite", "add_arguments", "run"]
 
@@ -48,17 +48,8 @@ def _config_key(suite: TaskSuite, config: EvalConfig, checkpoint: str, seed: int
 
 def _load_partial(path: Path, key: str) -> dict[tuple[str, str, int], dict]:
     """Episodes finished by an earlier run of the same evaluation (resume after a kill)."""
-    done: dict[tuple[str, str, int], dict] = {}
-    if not path.exists():
-        return done
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut short by the kill
-        if row.get("key") == key:
-            done[(row["method"], row["record"]["task"], row["record"]["repeat"])] = row["record"]
-    return done
+    return {(row["method"], row["record"]["task"], row["record"]["repeat"]): row["record"]
+            for row in read_resume_rows(path, key)}
 
 
 def evaluate(
@@ -316,6 +307,16 @@ def _compare_only(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_run_arguments(args: argparse.Namespace, suite: TaskSuite, methods: Sequence[MethodSpec]) -> TaskSuite:
+    """The checks ``vfmpc eval`` and ``vfmpc demo`` share: ``--repeats``, ``--limit`` (the
+    suite cut to its first tasks, which is returned) and, when a method uses the model,
+    ``--backend``/``--device``. A bad value is a ``ValueError`` naming the option."""
+    suite = first_tasks(suite, args.repeats, args.limit)
+    if any(m.kind == "visual_mpc" for m in methods):
+        check_model_arguments(args)
+    return suite
+
+
 def run(args: argparse.Namespace) -> int:
     from vfmpc.eval.report import format_report
 
@@ -336,14 +337,7 @@ def run(args: argparse.Namespace) -> int:
         config = EvalConfig(cost=args.cost, goal_sigma=args.goal_sigma, tracker=args.tracker,
                             track_size=args.track_size, steps=args.steps)
         methods = parse_methods(args.methods, config)
-        if args.repeats < 1:
-            raise ValueError(f"repeats: expected >= 1, got {args.repeats}")
-        if args.limit is not None:
-            if args.limit < 1:
-                raise ValueError(f"limit: expected >= 1, got {args.limit}")
-            suite = TaskSuite(suite.name, suite.image_size, suite.tasks[: args.limit], suite.description)
-        if any(m.kind == "visual_mpc" for m in methods):
-            check_model_arguments(args)
+        suite = check_run_arguments(args, suite, methods)
     except ValueError as exc:
         print(f"vfmpc eval: error: {exc}", file=sys.stderr)
         return 2

@@ -47,7 +47,7 @@ from vfmpc.control.tracking import DesignatedPoint, ground_truth_pixels
 from vfmpc.errors import InputError
 from vfmpc.fields import check_fields
 
-__all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SUITES", "GOAL_TYPES", "LIMITS"]
+__all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SUITES", "GOAL_TYPES", "LIMITS", "first_tasks"]
 
 TASKS_DIR = Path(__file__).with_name("tasks")
 BUILTIN_SUITES = ("default", "rotate", "tune", "mixed", "mixed_tune", "track", "track_tune")
@@ -285,3 +285,16 @@ def load_tasks(spec: str | Path) -> TaskSuite:
             raise InputError(f"{path.name}: tasks[{i}].steps: expected an integer <= {LIMITS['steps']}, got {task.steps}")
     return TaskSuite(str(spec) if str(spec) in BUILTIN_SUITES else path.stem, suite.image_size,
                      suite.tasks, suite.description)
+
+
+def first_tasks(suite: TaskSuite, repeats: int, limit: int | None) -> TaskSuite:
+    """The checks of a run's ``--repeats`` (>= 1) and ``--limit`` (>= 1, or None: every
+    task), and the suite cut to its first ``limit`` tasks. A bad value is a ``ValueError``
+    naming the option."""
+    if repeats < 1:
+        raise ValueError(f"repeats: expected >= 1, got {repeats}")
+    if limit is None:
+        return suite
+    if limit < 1:
+        raise ValueError(f"limit: expected >= 1, got {limit}")
+    return TaskSuite(suite.name, suite.image_size, suite.tasks[:limit], suite.description)

@@ -33,7 +33,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from vfmpc.control.tracking import TRACKERS, ground_truth_pixels, make_tracker
-from vfmpc.eval.tasks import BUILTIN_SUITES, Task, TaskSuite, load_tasks
+from vfmpc.eval.tasks import BUILTIN_SUITES, Task, TaskSuite, first_tasks, load_tasks
+from vfmpc.files import read_resume_rows
 
 __all__ = ["PUSHES", "LOST_PX", "TrackerSpec", "Recording", "parse_trackers", "record_push",
            "replay", "summarize", "format_table", "track_eval", "add_arguments", "run"]
@@ -380,15 +381,8 @@ def track_eval(
     sizes = {int(getattr(t, "size", suite.image_size) or suite.image_size) for t in trackers.values()}
     key = _key(suite, specs, pushes, seed)
     partial = Path(partial_path) if partial_path else None
-    done: dict[tuple, dict] = {}
-    if partial is not None and partial.exists():
-        for line in partial.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut short by a kill
-            if row.get("key") == key:
-                done[(row["tracker"], row["record"]["task"], row["record"]["push"], row["record"]["repeat"])] = row["record"]
+    done = {(row["tracker"], row["record"]["task"], row["record"]["push"], row["record"]["repeat"]): row["record"]
+            for row in read_resume_rows(partial, key)}
     jobs = [(ti, t, p, r) for p in pushes for ti, t in enumerate(suite.tasks)
             for r in range(1 if p in DETERMINISTIC_PUSHES else repeats)]
     results: dict[str, list[dict]] = {label: [] for label in trackers}
@@ -446,12 +440,7 @@ def run(args: argparse.Namespace) -> int:
         suite = load_tasks(args.tasks)
         specs = parse_trackers(args.trackers)
         pushes = parse_pushes(args.pushes)
-        if args.repeats < 1:
-            raise ValueError(f"repeats: expected >= 1, got {args.repeats}")
-        if args.limit is not None:
-            if args.limit < 1:
-                raise ValueError(f"limit: expected >= 1, got {args.limit}")
-            suite = TaskSuite(suite.name, suite.image_size, suite.tasks[: args.limit], suite.description)
+        suite = first_tasks(suite, args.repeats, args.limit)
     except ValueError as exc:
         print(f"vfmpc track-eval: error: {exc}", file=sys.stderr)
         return 2

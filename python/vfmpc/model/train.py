@@ -497,7 +497,7 @@ def train_step(run: TrainingRun, images: torch.Tensor, states: torch.Tensor, act
         raise ValueError(f"dataset sequences have {images.shape[1]} frames, settings.seq_len is {settings.seq_len}")
     gen = torch.Generator().manual_seed(derived_seed(settings.seed, 2, run.step, run.ranks.rank))
     chooser = GroundTruthChooser(images.shape[0], run.step, settings.ss_k, gen, run.device)
-    losses = run.losses or TrainingLosses(run.net, settings.motion_weight, settings.state_loss_weight, run.ranks.world)
+    losses = run.losses if run.losses is not None else TrainingLosses(run.net, settings.motion_weight, settings.state_loss_weight, run.ranks.world)
     loss, image_loss, state_loss = losses(images, states, actions, chooser.draw(settings.seq_len))
     if not torch.isfinite(loss):
         raise FloatingPointError(f"non-finite loss at step {run.step}")
