@@ -445,3 +445,22 @@ def test_batched_windows_equal_the_collated_items(train_set):
     assert images.stride() == expected["images"].stride()
     with pytest.raises(IndexError):
         train_set.batch([len(train_set)])
+
+
+def test_kept_snapshots_are_the_weights_of_their_steps(tmp_path, train_set, val_set):
+    """--keep-weights-every N keeps every N-th step's weights beside the latest; a resumed run
+    keeps adding them, and the snapshot of the last step is that step's model.pt."""
+    from vfmpc.model.train import snapshot_path
+
+    train(tmp_path, CONFIG, settings(steps=4, checkpoint_every=1, keep_weights_every=2), train_set, val_set,
+          progress=False)
+    train(tmp_path, CONFIG, settings(steps=6, checkpoint_every=1, keep_weights_every=2), train_set, val_set,
+          resume=True, progress=False)
+    kept = sorted(p.name for p in (tmp_path / "snapshots").iterdir())
+    assert kept == [snapshot_path(tmp_path, s).name for s in (2, 4, 6)]
+    last, latest = weights(snapshot_path(tmp_path, 6)), weights(tmp_path / "model.pt")
+    assert all(torch.equal(last[k], latest[k]) for k in latest)
+    early = weights(snapshot_path(tmp_path, 2))
+    assert any(not torch.equal(early[k], latest[k]) for k in latest)
+    with pytest.raises(ValueError, match="keep_weights_every"):
+        settings(steps=2, keep_weights_every=-1)

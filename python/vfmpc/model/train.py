@@ -43,6 +43,7 @@ from vfmpc.model.checkpoint import (
     FORMAT,
     VERSION,
     CheckpointError,
+    atomic_torch_save,
     load_model_state,
     prepare_run_dir,
     read_checkpoint,
@@ -54,6 +55,7 @@ from vfmpc.model.metrics import score_rollout
 from vfmpc.model.predictor import choose_device, configure_threads
 
 CHECKPOINT_NAME = "checkpoint.pt"  # full training state, latest
+SNAPSHOT_DIR = "snapshots"  # weights kept by --keep-weights-every
 WEIGHTS_NAME = "model.pt"  # weights-only, what load_predictor reads
 LOG_NAME = "log.csv"
 SUMMARY_NAME = "summary.json"
@@ -91,6 +93,9 @@ class TrainSettings:
     # torch.compile the forward pass and losses (inductor; the backward is compiled with it).
     # Not a resume key: a run may be resumed with or without it (same numbers to float rounding).
     compile: bool = False
+    # Also keep the weights of every N-th step as snapshots/model-STEP.pt (0: only the latest),
+    # for choosing among them by closed loop afterwards. Not a resume key.
+    keep_weights_every: int = 0
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch", "checkpoint_every", "val_every"):
@@ -105,6 +110,8 @@ class TrainSettings:
             raise ValueError(f"ss_k must be positive (or inf), got {self.ss_k!r}")
         if not self.state_loss_weight >= 0:
             raise ValueError(f"state_loss_weight must be >= 0, got {self.state_loss_weight!r}")
+        if not isinstance(self.keep_weights_every, int) or self.keep_weights_every < 0:
+            raise ValueError(f"keep_weights_every must be an integer >= 0, got {self.keep_weights_every!r}")
         if not (math.isfinite(self.motion_weight) and self.motion_weight >= 0):
             raise ValueError(f"motion_weight must be a finite value >= 0, got {self.motion_weight!r}")
         if self.workers < 0 or self.val_sequences < 0:
@@ -525,8 +532,16 @@ def save_checkpoint(run: TrainingRun, elapsed: float) -> None:
         "rng": rng_snapshot(),
     }
     # Both files of one step, switched together: a kill never leaves them disagreeing.
-    save_run_state(run.out, run.step, {CHECKPOINT_NAME: training,
-                                       WEIGHTS_NAME: weights_payload(run.config, run.model.state_dict())})
+    weights = weights_payload(run.config, run.model.state_dict())
+    save_run_state(run.out, run.step, {CHECKPOINT_NAME: training, WEIGHTS_NAME: weights})
+    keep = run.settings.keep_weights_every
+    if keep and run.step % keep == 0:
+        atomic_torch_save(weights, snapshot_path(run.out, run.step))
+
+
+def snapshot_path(out: str | os.PathLike[str], step: int) -> Path:
+    """Where ``--keep-weights-every`` keeps the weights of ``step``."""
+    return Path(out) / SNAPSHOT_DIR / f"model-{step:08d}.pt"
 
 
 def log_row(run: TrainingRun, losses: StepLosses, batch: int, elapsed: float, per_epoch: int) -> dict[str, Any]:
@@ -687,6 +702,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="W: pixels that changed since the previous true frame weigh 1+W in the "
                         "image loss (0: plain L2)")
     parser.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
+    parser.add_argument("--keep-weights-every", type=int, default=0, metavar="N",
+                        help="also keep the weights of every N-th step as OUT/snapshots/model-STEP.pt "
+                        "(for choosing a checkpoint by closed loop afterwards; 0: only the latest)")
     parser.add_argument("--val-every", type=int, default=200, help="steps between validations")
     parser.add_argument("--val-sequences", type=int, default=128, help="validation sequences scored at each validation")
     parser.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out for validation")
@@ -720,6 +738,7 @@ def run(args: argparse.Namespace) -> int:
                 val_every=args.val_every, val_sequences=args.val_sequences, workers=args.workers,
                 max_minutes=args.max_minutes, world_size=ranks.world, init_from=args.init,
                 motion_weight=args.motion_weight, compile=args.compile,
+                keep_weights_every=args.keep_weights_every,
             )
             choose_device(args.device)
             if args.tensorboard:  # before loading the data: fail fast without the package
