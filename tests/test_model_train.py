@@ -464,3 +464,11 @@ def test_kept_snapshots_are_the_weights_of_their_steps(tmp_path, train_set, val_
     assert any(not torch.equal(early[k], latest[k]) for k in latest)
     with pytest.raises(ValueError, match="keep_weights_every"):
         settings(steps=2, keep_weights_every=-1)
+
+
+def test_the_torchrun_entry_reports_user_errors_in_one_line(tmp_path, capsys):
+    from vfmpc.model.train import main
+
+    assert main(["--data", str(tmp_path / "no-such-data"), "--out", str(tmp_path / "run"), "--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("python -m vfmpc.model.train: error:") and "no-such-data" in err and "\n" not in err

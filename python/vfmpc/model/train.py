@@ -784,9 +784,18 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The entry ``torchrun`` starts (``python -m vfmpc.model.train``): the same options and the
+    same one-line errors as ``vfmpc train``."""
+    from vfmpc.errors import UserError
+
     parser = argparse.ArgumentParser(prog="python -m vfmpc.model.train", description=__doc__.split("\n")[0])
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except UserError as exc:
+        print(f"{parser.prog}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
