@@ -109,3 +109,13 @@ def test_eval_gifs_play_at_4_fps_and_plot_writes_the_distances(tmp_path, capsys,
     assert "--plot" in capsys.readouterr().err
     summary = json.loads(results.read_text())
     assert len(summary["methods"]["initial"]["per_task"][0]["distance_per_step"]) == 3
+
+
+def test_encoded_pngs_decode_to_the_same_pixels(tmp_path):
+    import imageio.v3 as iio
+
+    from vfmpc.viz import encode_png, write_png
+
+    image = np.random.default_rng(0).integers(0, 256, (17, 23, 3), dtype=np.uint8)
+    assert np.array_equal(iio.imread(encode_png(image), extension=".png"), image)
+    assert np.array_equal(iio.imread(write_png(tmp_path / "a.png", image)), image)

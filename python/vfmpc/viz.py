@@ -273,12 +273,18 @@ def stack_rows(rows: Sequence[np.ndarray], gap: int = 2) -> np.ndarray:
     return np.concatenate([r for row in rows for r in (row, blank)][:-1], axis=0)
 
 
-def write_png(path: str | Path, image: np.ndarray) -> Path:
-    """Write an RGB image as a PNG, atomically."""
+def encode_png(image: np.ndarray) -> bytes:
+    """An RGB (or grey) uint8 image as PNG bytes (what the page serves and write_png writes)."""
     import imageio.v3 as iio
 
+    return iio.imwrite("<bytes>", np.ascontiguousarray(np.asarray(image, np.uint8)), extension=".png")
+
+
+def write_png(path: str | Path, image: np.ndarray) -> Path:
+    """Write an RGB image as a PNG, atomically."""
+    data = encode_png(image)
     with atomic_write(path) as tmp:
-        iio.imwrite(tmp, np.asarray(image, np.uint8))
+        Path(tmp).write_bytes(data)
     return Path(path)
 
 

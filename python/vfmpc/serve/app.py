@@ -29,6 +29,7 @@ from starlette.staticfiles import StaticFiles
 
 from vfmpc.eval.methods import METHODS
 from vfmpc.eval.tasks import TaskSuite
+from vfmpc.viz import encode_png
 from vfmpc.serve.episodes import (
     MAX_STEPS,
     PLAN_BUDGET,
@@ -40,7 +41,6 @@ from vfmpc.serve.episodes import (
     frame_image,
     gif_bytes,
     parse_request,
-    png,
     predicted_image,
 )
 from vfmpc.serve.errors import BadInput, shown
@@ -172,7 +172,7 @@ def create_app(
             image = await on_scene_thread(catalog.image, name)
         except BadInput as exc:
             raise HTTPException(404, str(exc)) from None
-        return Response(png(image), media_type="image/png")
+        return Response(encode_png(image), media_type="image/png")
 
     async def create_episode(request: Request) -> Response:
         raw = await request.body()
@@ -218,7 +218,7 @@ def create_app(
         episode = episode_or_404(request)
         scale = _query_int(request, "scale", 8, 1, 16)
         t = frame_index(request, episode, "frame")
-        return Response(await run_in_threadpool(lambda: png(frame_image(episode, t, scale))), media_type="image/png")
+        return Response(await run_in_threadpool(lambda: encode_png(frame_image(episode, t, scale))), media_type="image/png")
 
     async def predicted(request: Request) -> Response:
         episode = episode_or_404(request)
@@ -227,7 +227,7 @@ def create_app(
         image = await run_in_threadpool(predicted_image, episode, t, panel)
         if image is None:
             raise HTTPException(404, f"t: {episode.spec.label} predicted no frames at step {t}")
-        return Response(await run_in_threadpool(png, image), media_type="image/png")
+        return Response(await run_in_threadpool(encode_png, image), media_type="image/png")
 
     async def stop(request: Request) -> Response:
         episode = episode_or_404(request)

@@ -475,15 +475,6 @@ class EpisodeRunner:
 
 
 # -- pictures ---------------------------------------------------------------------------------
-def png(image: np.ndarray) -> bytes:
-    import cv2
-
-    ok, data = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("png: encoding failed")
-    return data.tobytes()
-
-
 def frame_image(episode: Episode, t: int, scale: int) -> np.ndarray:
     """Camera frame ``t`` enlarged ``scale`` times (nearest), with the true pixel (red), the
     tracked one (yellow ring) and the goal (green), as in the GIFs."""
