@@ -472,3 +472,15 @@ def test_the_torchrun_entry_reports_user_errors_in_one_line(tmp_path, capsys):
     assert main(["--data", str(tmp_path / "no-such-data"), "--out", str(tmp_path / "run"), "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("python -m vfmpc.model.train: error:") and "no-such-data" in err and "\n" not in err
+
+
+def test_resuming_a_finished_run_takes_no_step_and_writes_strict_json(tmp_path, train_set, val_set):
+    import json
+
+    train(tmp_path, CONFIG, settings(steps=2, checkpoint_every=2), train_set, val_set, progress=False)
+    before = weights(tmp_path / "model.pt")
+    again = train(tmp_path, CONFIG, settings(steps=2, checkpoint_every=2), train_set, val_set, resume=True, progress=False)
+    summary = json.loads((tmp_path / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(f"summary has {c}"))
+    assert again.step == 2 and summary["step"] == 2 and summary["last_loss"] is None
+    after = weights(tmp_path / "model.pt")
+    assert all(torch.equal(before[k], after[k]) for k in before)

@@ -573,7 +573,9 @@ def write_summary(run: TrainingRun, finished: bool, last_loss: float, val: dict[
         dist.all_gather_object(digests, digest)
     if run.ranks.main:
         write_json_atomic(run.out / SUMMARY_NAME, {
-            "step": run.step, "finished": finished, "last_loss": last_loss, "val": val,
+            "step": run.step, "finished": finished,
+            "last_loss": last_loss if math.isfinite(last_loss) else None,  # None: no step taken (strict JSON)
+            "val": val,
             "world_size": run.ranks.world, "rank_parameter_sha256": digests, "elapsed_s": elapsed})
 
 
@@ -770,7 +772,8 @@ def run(args: argparse.Namespace) -> int:
         if ranks.main:
             status = "done" if result.finished else "stopped at the time limit (resume with --resume)"
             val = ", ".join(f"{k}={v:.4g}" for k, v in result.val.items())
-            print(f"vfmpc train: {status} at step {result.step}, loss {result.last_loss:.5g}"
+            loss = f"loss {result.last_loss:.5g}" if math.isfinite(result.last_loss) else "no step taken"
+            print(f"vfmpc train: {status} at step {result.step}, {loss}"
                   f"{', ' + val if val else ''}; {result.elapsed_s / 60:.1f} min", file=sys.stderr)
         succeeded = True
         return 0
