@@ -634,6 +634,8 @@ def serve_args(**overrides):
     ({"port": 70000}, "port:"),
     ({"queue": 0}, "queue:"),
     ({"checkpoint": "/no/such.pt"}, "checkpoint:"),
+    ({"backend": "turbo"}, "backend must be one of auto, eager"),
+    ({"device": "tpu"}, "device:"),
 ])
 def test_serve_user_errors_are_one_line_and_exit_2(overrides, field, capsys):
     assert serve_args(**overrides) == 2

@@ -12,6 +12,7 @@ import socket
 import sys
 from pathlib import Path
 
+from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
 from vfmpc.eval.tasks import BUILTIN_SUITES, load_tasks
 
 __all__ = ["add_arguments", "run"]
@@ -21,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (127.0.0.1: this machine only)")
     parser.add_argument("--port", type=int, default=8765, help="port (0: a free one)")
     parser.add_argument("--checkpoint", default="default", help="model checkpoint path, or 'default'")
+    add_model_arguments(parser)
     parser.add_argument("--tasks", default="default", help=f"the scenes offered: a task file or a suite ({', '.join(BUILTIN_SUITES)})")
     parser.add_argument("--queue", type=int, default=4, help="episodes that may wait for the model (beyond: HTTP 429)")
     parser.add_argument("--allow-host", action="append", default=[], metavar="NAME",
@@ -53,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"queue: expected >= 1, got {args.queue}")
         if args.checkpoint != "default" and not Path(args.checkpoint).is_file():
             raise ValueError(f"checkpoint: no file {args.checkpoint!r}")
+        if args.backend != "auto" or args.device is not None:  # the defaults need no check (nor torch, yet)
+            check_model_arguments(args)
         sock = _listen(args.host, args.port)
     except ValueError as exc:
         print(f"vfmpc serve: error: {exc}", file=sys.stderr)
@@ -64,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     def load() -> object:
         from vfmpc.model import load_predictor
 
-        return load_predictor(args.checkpoint)
+        return load_predictor(args.checkpoint, device=args.device, backend=args.backend)
 
     app = create_app(suite, load, checkpoint=str(args.checkpoint), queue_size=args.queue, host=args.host,
                      allowed_hosts=args.allow_host)
