@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from vfmpc.model import CDNA, CDNAConfig, VideoPredictor, load_predictor
+from vfmpc.model import CDNA, CDNAConfig, VideoPredictor
 from vfmpc.model.backends import BACKENDS, missing_requirement
 from vfmpc.model.cdna import CONTEXT_FRAMES, GroundTruthChooser
 from vfmpc.model.train import TrainingLosses
@@ -38,13 +38,21 @@ HORIZON = 3
 
 
 def median_call_s(fn: Callable[[], object], repeats: int) -> float:
+    return median_call_times(fn, repeats)[0]
+
+
+def median_call_times(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
+    """Median wall and median CPU seconds (this process, all its threads) of a call of `fn`.
+    At one thread the CPU time is the work a call costs, whatever share of a core the other
+    jobs on the machine leave it; the wall time also counts the waiting."""
     fn()  # warm-up
-    times = []
+    walls, cpus = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def fmt_range(values: list[float], digits: int = 0) -> str:
@@ -94,18 +102,25 @@ def bench_inference(nets: dict[str, CDNA], backends: list[str], threads: list[in
                 cfg = preds[(width, "eager")].config
                 images, states, actions = planning_inputs(cfg, m)
                 per_round: dict[str, list[float]] = {b: [] for b in backends}
+                cpu_round: dict[str, list[float]] = {b: [] for b in backends}
                 ratios: dict[str, list[float]] = {b: [] for b in backends}
+                cpu_ratios: dict[str, list[float]] = {b: [] for b in backends}
                 for _ in range(rounds):
-                    ms_now = {b: 1e3 * median_call_s(lambda p=preds[(width, b)]: p.predict_flows(images, states, actions),
-                                                     repeats) for b in backends}
+                    now = {b: median_call_times(lambda p=preds[(width, b)]: p.predict_flows(images, states, actions),
+                                                repeats) for b in backends}
                     for b in backends:
-                        per_round[b].append(ms_now[b])
-                        ratios[b].append(ms_now["eager"] / ms_now[b])
+                        per_round[b].append(1e3 * now[b][0])
+                        cpu_round[b].append(1e3 * now[b][1])
+                        ratios[b].append(now["eager"][0] / now[b][0])
+                        cpu_ratios[b].append(now["eager"][1] / now[b][1])
                 for b in backends:
                     rows.append({"threads": n, "width": width, "M": m, "H": HORIZON, "backend": b,
-                                 "ms": per_round[b], "speedup_vs_eager": ratios[b]})
+                                 "ms": per_round[b], "speedup_vs_eager": ratios[b],
+                                 "cpu_ms": cpu_round[b], "cpu_speedup_vs_eager": cpu_ratios[b]})
                 cells = "  ".join(f"{b} {fmt_range(per_round[b])} ms ({fmt_range(ratios[b], 2)}×)" for b in backends)
-                print(f"  threads={n} width={width} M={m}: {cells}", flush=True)
+                print(f"  threads={n} width={width} M={m} wall: {cells}", flush=True)
+                cells = "  ".join(f"{b} {fmt_range(cpu_round[b])} ms ({fmt_range(cpu_ratios[b], 2)}×)" for b in backends)
+                print(f"  threads={n} width={width} M={m} cpu:  {cells}", flush=True)
     return rows
 
 
@@ -220,10 +235,14 @@ def main() -> None:
         shipped, half = list(nets)
         best = {}
         for r in inference:
-            if r["threads"] == max(threads) and r["M"] == 20:
+            if r["M"] != 20:
+                continue
+            if r["threads"] == max(threads):
                 best[(r["width"], r["backend"])] = statistics.median(r["ms"])
-                if r["width"] == shipped and r["backend"] != "eager":
-                    print(f"  shipped replan M=20 {r['backend']}: {fmt_range(r['speedup_vs_eager'], 2)}× eager (target ≥ 2)")
+            if r["width"] == shipped and r["backend"] != "eager":
+                cpu = f", CPU time {fmt_range(r['cpu_speedup_vs_eager'], 2)}×" if r["threads"] == 1 else ""
+                print(f"  shipped replan M=20 {r['backend']}, {r['threads']} thread(s): wall "
+                      f"{fmt_range(r['speedup_vs_eager'], 2)}×{cpu} eager (target ≥ 2)")
         fastest_half = min(v for (w, _), v in best.items() if w == half)
         print(f"  ½ width fastest {fastest_half:.0f} ms vs ¼ width eager {best[(shipped, 'eager')]:.0f} ms (target ≤)")
     for r in training:

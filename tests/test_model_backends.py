@@ -130,6 +130,64 @@ def test_a_failing_build_falls_back_to_eager_with_a_warning(cache, monkeypatch):
     assert_same_prediction(out, pred.predict_flows(images, states, actions, share_context=False), atol=1e-5)
 
 
+def test_a_verified_artefact_loads_unchecked_until_its_bytes_change(cache, monkeypatch):
+    """The check against eager runs after a build and for a file whose bytes differ from its
+    stamp; a warm start of the stamped file runs none. (A stand-in artefact whose runner is
+    eager, so that the test needs no compiler.)"""
+    checks: list[str] = []
+    real_verify = backends_module.ArtefactBackend.verify
+
+    def counting_verify(self, runner, horizon):
+        checks.append("verify")
+        return real_verify(self, runner, horizon)
+
+    def fake_build(self, path, horizon):
+        path.write_bytes(b"artefact for H=%d" % horizon)
+
+    def fake_load(self, path):
+        if not path.read_bytes().startswith(b"artefact"):
+            raise RuntimeError("not an artefact")
+        return lambda *inputs: backends_module.EagerBackend(self.reference)(*inputs)
+
+    monkeypatch.setattr(backends_module, "missing_requirement", lambda name, device: None)
+    monkeypatch.setattr(backends_module.CompiledBackend, "build", fake_build)
+    monkeypatch.setattr(backends_module.CompiledBackend, "load", fake_load)
+    monkeypatch.setattr(backends_module.ArtefactBackend, "verify", counting_verify)
+
+    def start() -> VideoPredictor:
+        pred = VideoPredictor(make_model(7), device="cpu", backend="compiled")
+        pred._backend.announce = lambda msg: None
+        pred.prepare(1)
+        assert pred.backend_for(1) == "compiled"
+        return pred
+
+    path = start()._backend.artefact_path(1)
+    assert checks == ["verify"] and path.with_name(path.name + ".verified").exists()
+    start()
+    assert checks == ["verify"]  # warm: trusted by its stamp
+    path.write_bytes(b"artefact for H=1, edited")
+    start()
+    assert checks == ["verify"] * 2  # other bytes: checked again (they agree here), stamped anew
+    start()
+    assert checks == ["verify"] * 2
+    path.write_bytes(b"garbage")
+    with pytest.warns(RuntimeWarning, match="stale or corrupt"):
+        start()  # fails to load: removed and built again
+    assert checks == ["verify"] * 3
+
+
+def test_the_artefact_name_changes_with_the_network_source_and_the_build_settings(cache, monkeypatch):
+    monkeypatch.setattr(backends_module, "missing_requirement", lambda name, device: None)
+    backend = VideoPredictor(make_model(), device="cpu", backend="compiled")._backend
+    name = backend.artefact_path(1)
+    backend.graph_digest = "edited"
+    assert backend.artefact_path(1) != name
+    backend.graph_digest = backends_module.graph_source_digest()
+    assert backend.artefact_path(1) == name
+    monkeypatch.setitem(backends_module.INDUCTOR_CONFIGS, "max_autotune", True)
+    assert backend.artefact_path(1) != name
+
+
 ARTEFACT_BACKENDS = [
     pytest.param("compiled", marks=[pytest.mark.slow, pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler")]),
     pytest.param("onnx", marks=[pytest.mark.slow, pytest.mark.skipif(not HAVE_ONNX, reason="vfmpc[onnx] not installed")]),

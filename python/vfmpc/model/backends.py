@@ -11,13 +11,18 @@
 * ``auto``: the first of :data:`AUTO_ORDER` that is installed, builds, and reproduces eager
   on this machine (``$VFMPC_BACKEND`` overrides the choice).
 
-Artefacts live in the cache (``vfmpc.model.cache``). Each one is checked against eager on
-random inputs whenever it is loaded; one that fails to load or to agree is deleted and built
-again, so a stale, foreign or truncated file costs a rebuild, never a wrong answer.
+Artefacts live in the cache (``vfmpc.model.cache``), named by a key of everything the
+compiled graph depends on: the weights, the source of the network and rollout modules, the
+build settings, the library versions and the CPU. Each one is checked against eager on random
+inputs after it is built, and then stamped; a file whose bytes no longer match its stamp (or
+that has none) is checked again when it is loaded. One that fails to load or to agree is
+deleted and built again, so a stale, foreign or truncated file costs a rebuild, never a wrong
+answer, and a warm start costs no check.
 """
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import importlib.util
 import io
 import logging
@@ -32,7 +37,10 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
-from vfmpc.model.cache import artefact_key, build_atomically, cache_root, discard, machine_tag, model_digest
+from vfmpc.model import cdna as cdna_module
+from vfmpc.model import rollout as rollout_module
+from vfmpc.model.cache import (artefact_key, build_atomically, cache_root, discard, is_verified, machine_tag,
+                               mark_verified, model_digest)
 from vfmpc.model.cdna import CONTEXT_FRAMES, apply_cdna_shifted
 from vfmpc.model.rollout import FlowRollout, output_names
 
@@ -47,11 +55,22 @@ BACKEND_ENV = "VFMPC_BACKEND"
 VERIFY_ATOL = 1e-4
 # The dynamic sample dimension of an exported rollout: any M in [1, MAX_SAMPLES].
 MAX_SAMPLES = 4096
-# Bump when the exported graph changes in a way the key does not see (e.g. FlowRollout's code).
+# Bump when the exported graph changes in a way the key does not see (the key sees the source
+# of GRAPH_MODULES, the build settings and the versions).
 ARTEFACT_FORMAT = 1
+# The modules whose code is the exported graph: an edit to either gives new artefact names.
+GRAPH_MODULES = (cdna_module, rollout_module)
 
 Outputs = tuple[np.ndarray, ...]
 Runner = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], Outputs]
+
+
+def graph_source_digest() -> str:
+    """SHA-256 of the source of GRAPH_MODULES."""
+    h = hashlib.sha256()
+    for module in GRAPH_MODULES:
+        h.update(Path(module.__file__).read_bytes())
+    return h.hexdigest()
 
 
 class BackendUnavailable(RuntimeError):
@@ -133,6 +152,7 @@ class ArtefactBackend:
         self.announce = announce or (lambda msg: print(msg, file=sys.stderr, flush=True))
         model = rollout.model
         self.digest = model_digest(model, model.config.to_json())
+        self.graph_digest = graph_source_digest()
         self.reference = FlowRollout(model).eval()  # eager, with the grouped-convolution operator
         self.export_module = FlowRollout(model, apply_cdna_shifted).eval()
         self.runners: dict[int, Runner] = {}
@@ -141,6 +161,10 @@ class ArtefactBackend:
     # -- subclass hooks
     def versions(self) -> dict[str, str]:
         return {"torch": torch.__version__}
+
+    def settings(self) -> dict[str, Any]:
+        """The build's settings (part of the key)."""
+        return {}
 
     def build(self, path: Path, horizon: int) -> None:
         raise NotImplementedError
@@ -152,7 +176,8 @@ class ArtefactBackend:
     def artefact_path(self, horizon: int) -> Path:
         key = artefact_key(
             backend=self.name, format=ARTEFACT_FORMAT, model=self.digest, horizon=horizon, max_samples=MAX_SAMPLES,
-            machine=machine_tag(self.device), versions=self.versions(),
+            machine=machine_tag(self.device), versions=self.versions(), graph=self.graph_digest,
+            settings=self.settings(),
         )
         return cache_root() / f"{self.name}-H{horizon}-{key}{self.suffix}"
 
@@ -185,9 +210,15 @@ class ArtefactBackend:
         return runner(*(t.contiguous() for t in inputs))
 
     def _load_verified(self, path: Path, horizon: int) -> Runner | None:
+        """The runner of the cached artefact at `path`, checked against eager unless its stamp
+        vouches for these very bytes; None (and the file removed) if it fails."""
         try:
             runner = self.load(path)
-            problem = self.verify(runner, horizon)
+            problem = None
+            if not is_verified(path):
+                problem = self.verify(runner, horizon)
+                if problem is None:
+                    mark_verified(path)
         except Exception as exc:  # a truncated or foreign file fails in the loader's own way
             problem = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
         if problem is None:
@@ -218,6 +249,7 @@ class ArtefactBackend:
             if problem is not None:
                 discard(path)
                 raise RuntimeError(f"the freshly built {self.name} model does not reproduce eager ({problem})")
+            mark_verified(path)
             self.announce(f"vfmpc: built in {spent:.0f} s")
         self.runners[horizon] = runner
         self.build_seconds[horizon] = spent
@@ -238,17 +270,29 @@ class ArtefactBackend:
             )
 
 
+# AOTInductor's settings: the weights frozen into the code (constant-folded, convolutions
+# prepacked for oneDNN).
+INDUCTOR_CONFIGS: dict[str, Any] = {"freezing": True}
+
+
 class CompiledBackend(ArtefactBackend):
     name = "compiled"
     suffix = ".pt2"
     verb = "compiling"
     typical_build_s = 250
 
+    def settings(self) -> dict[str, Any]:
+        return {"inductor": INDUCTOR_CONFIGS}
+
     def build(self, path: Path, horizon: int) -> None:
         # Inductor's own cache under ours, so a rebuild of the same graph reuses compiled kernels.
         os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(cache_root() / "inductor"))
         program = self._export(horizon)
-        torch._inductor.aoti_compile_and_package(program, package_path=str(path), inductor_configs={"freezing": True})
+        # Inductor freezes only a graph compiled without autograd: with grad enabled "freezing"
+        # is ignored, and every call re-lays the conv weights out and runs them unpacked.
+        with torch.no_grad():
+            torch._inductor.aoti_compile_and_package(program, package_path=str(path),
+                                                     inductor_configs=dict(INDUCTOR_CONFIGS))
 
     def load(self, path: Path) -> Runner:
         # The package's C++ loader directly: torch._inductor.aoti_load_package wraps the same

@@ -5,7 +5,9 @@ artefact is named by a key that hashes everything its validity depends on: the w
 config (the model digest), the library versions, the device and CPU, and the shapes it was
 built for. A changed checkpoint or an upgraded torch therefore looks up a different file
 instead of loading a stale one; a file that fails to load or to reproduce eager's outputs is
-deleted and rebuilt by the caller.
+deleted and rebuilt by the caller. An artefact that has reproduced eager once gets a stamp
+beside it (``<name>.verified``: its name and SHA-256), and is then loaded without running
+that check again for as long as its bytes are the ones stamped.
 """
 from __future__ import annotations
 
@@ -96,9 +98,41 @@ def remove_abandoned_builds(folder: Path) -> None:
             pass
 
 
-def discard(path: Path) -> None:
-    """Remove a stale or corrupt artefact (another process may have removed it already)."""
+def file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def stamp_path(path: Path) -> Path:
+    return path.with_name(path.name + ".verified")
+
+
+def mark_verified(path: Path) -> None:
+    """Record that the artefact at `path`, as its bytes are now, reproduced eager. The stamp
+    names the artefact too, so a stamp copied along with an artefact to another key does not
+    vouch for it there."""
+    stamp = stamp_path(path)
+    tmp = stamp.with_name(f".{stamp.name}.{os.getpid()}.tmp")
+    tmp.write_text(f"{path.name} {file_digest(path)}\n")
+    os.replace(tmp, stamp)
+
+
+def is_verified(path: Path) -> bool:
+    """Whether `path` holds exactly the bytes that ``mark_verified`` recorded under its name."""
     try:
-        path.unlink()
-    except FileNotFoundError:
-        pass
+        return stamp_path(path).read_text().split() == [path.name, file_digest(path)]
+    except OSError:
+        return False
+
+
+def discard(path: Path) -> None:
+    """Remove a stale or corrupt artefact and its stamp (another process may have removed
+    them already)."""
+    for p in (path, stamp_path(path)):
+        try:
+            p.unlink()
+        except FileNotFoundError:
+            pass
