@@ -347,6 +347,9 @@ class OnnxBackend(ArtefactBackend):
         options.intra_op_num_threads = torch.get_num_threads()
         options.inter_op_num_threads = 1
         options.log_severity_level = 3
+        # Idle pool threads sleep rather than spin on cores that other jobs need (as torch's
+        # do, OMP_WAIT_POLICY=PASSIVE: vfmpc/__init__.py).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         names = [i.name for i in session.get_inputs()]
 
