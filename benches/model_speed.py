@@ -27,6 +27,8 @@ import time
 from typing import Callable
 
 import numpy as np
+
+from vfmpc import __version__ as vfmpc_version  # before torch: vfmpc sets OMP_WAIT_POLICY, read when torch loads
 import torch
 
 from vfmpc.model import CDNA, CDNAConfig, VideoPredictor
@@ -210,7 +212,8 @@ def main() -> None:
     ms = [int(m) for m in args.samples.split(",")]
     backends = [b for b in BACKENDS if missing_requirement(b, torch.device("cpu")) is None]
     nets = models(args.checkpoint)
-    print(f"vfmpc model speed: torch {torch.__version__}, {os.cpu_count()} cores, backends {', '.join(backends)}; "
+    print(f"vfmpc {vfmpc_version} model speed: torch {torch.__version__}, {os.cpu_count()} cores, backends {', '.join(backends)}; "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, load average {os.getloadavg()[0]:.2f}; "
           f"times in ms, median [range] over {args.rounds} alternating rounds", flush=True)
     inference, naive, startup = [], {}, {}
     if not args.skip_inference:
@@ -230,7 +233,7 @@ def main() -> None:
         training = bench_training(chosen, [int(b) for b in args.train_batches.split(",")], args.seq_len,
                                   args.train_threads, args.rounds, max(1, args.repeats - 1))
 
-    print("\ntargets:")
+    print(f"\ntargets (load average now {os.getloadavg()[0]:.2f}):")
     if inference:
         shipped, half = list(nets)
         best = {}

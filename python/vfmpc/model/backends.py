@@ -343,19 +343,28 @@ class OnnxBackend(ArtefactBackend):
     def load(self, path: Path) -> Runner:
         import onnxruntime as ort
 
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = torch.get_num_threads()
-        options.inter_op_num_threads = 1
-        options.log_severity_level = 3
-        # Idle pool threads sleep rather than spin on cores that other jobs need (as torch's
-        # do, OMP_WAIT_POLICY=PASSIVE: vfmpc/__init__.py).
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        names = [i.name for i in session.get_inputs()]
+        # One session per torch thread count, made when first needed: ONNX Runtime fixes its
+        # pool's size when a session is made, and the predictor's threads follow torch's.
+        sessions: dict[int, Any] = {}
+
+        def session_for(threads: int) -> Any:
+            if threads not in sessions:
+                options = ort.SessionOptions()
+                options.intra_op_num_threads = threads
+                options.inter_op_num_threads = 1
+                options.log_severity_level = 3
+                # Idle pool threads sleep rather than spin on cores that other jobs need (as
+                # torch's do, OMP_WAIT_POLICY=PASSIVE: vfmpc/__init__.py).
+                options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+                sessions[threads] = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            return sessions[threads]
+
+        names = [i.name for i in session_for(torch.get_num_threads()).get_inputs()]
 
         def run(context_images: torch.Tensor, context_states: torch.Tensor, actions: torch.Tensor) -> Outputs:
             feed = {n: t.detach().cpu().numpy() for n, t in zip(names, (context_images, context_states, actions))}
-            return tuple(np.ascontiguousarray(o) for o in session.run(None, feed))
+            outputs = session_for(torch.get_num_threads()).run(None, feed)
+            return tuple(np.ascontiguousarray(o) for o in outputs)
 
         return run
 
