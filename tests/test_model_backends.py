@@ -214,8 +214,9 @@ def test_artefact_backend_equals_eager_and_is_cached(backend, cache):
                                    pred.predict_flows(images, states, actions, share_context=False))
     assert not [w for w in caught if "vfmpc:" in str(w.message)]  # served by the backend, never by eager
     assert pred.backend_for(2) == backend
-    files = sorted(cache.glob(f"{backend}-H*"))
+    files = sorted(f for f in cache.glob(f"{backend}-H*") if not f.name.endswith(".verified"))
     assert [f.name.split("-")[1] for f in files] == ["H1", "H2"]
+    assert all(f.with_name(f.name + ".verified").exists() for f in files)  # checked once, stamped
 
     # Cached: a new predictor of the same weights builds nothing and starts at once.
     again = VideoPredictor(make_model(3), device="cpu", backend=backend)
