@@ -46,9 +46,10 @@ from vfmpc.model.rollout import FlowRollout, output_names
 
 BACKENDS = ("eager", "compiled", "onnx")
 BACKEND_CHOICES = ("auto", *BACKENDS)
-# What "auto" tries, in order. benches/model_speed.py on the shared 2-core VM: at 1 thread (how
-# vfmpc runs there) compiled beat eager 1.2-1.6x and ONNX Runtime lost (0.6x); at 2 threads
-# under other jobs' load ONNX Runtime's own thread pool won (README, "Model speed").
+# What "auto" tries, in order. benches/model_speed.py on the shared 2-core VM (README, "Model
+# speed"): compiled beat eager 1.15-1.34x in CPU time at 1 thread (how vfmpc runs there) and
+# 1.0-2.8x at 2 contended threads; ONNX Runtime was 0.87-1.05x at 1 thread and 0.97-1.14x at 2,
+# so it only serves where no C++ compiler is.
 AUTO_ORDER = ("compiled", "onnx", "eager")
 BACKEND_ENV = "VFMPC_BACKEND"
 # A built artefact must reproduce eager's outputs this closely (float32, same operator).
