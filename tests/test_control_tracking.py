@@ -121,6 +121,73 @@ def test_the_point_is_recovered_after_a_band_hides_it():
     assert errors[-4:].max() < 0.15, errors
 
 
+def _shaded_rod(frame: np.ndarray, x: float, half_width: float = 10.0, bottom: float = 200.0) -> np.ndarray:
+    """The pusher rod as the camera sees it: an upright cylinder of the rod's colour
+    (``ROD_RGB``), shaded across its width (30-65 % lit), from the top of the image."""
+    from vfmpc.control.tracking import ROD_RGB
+
+    out = frame.copy()
+    cols = np.arange(SIZE)
+    across = (cols - x) / half_width
+    inside = np.abs(across) <= 1.0
+    light = 0.3 + 0.35 * np.sqrt(np.clip(1.0 - across**2, 0.0, 1.0))
+    band = np.round(255.0 * light[:, None] * np.asarray(ROD_RGB)[None]).astype(np.uint8)  # [SIZE, 3]
+    rows = slice(0, int(bottom))
+    out[rows, inside] = band[inside][None]
+    return out
+
+
+def test_a_pale_rod_standing_over_a_pale_box_beside_a_pale_distractor_is_no_face():
+    """The rod's own colour (near white, as the scene's pale objects) stands over the point
+    of a near-white box for five steps while it pushes the box on, a box of the same colour
+    beside: every step's error stays within 2 px and the point is held again at the end."""
+    from vfmpc.control.tracking import ROD_RGB
+
+    pale = tuple(int(round(255 * 0.6 * v)) for v in ROD_RGB)  # the rod's colour where it is half lit
+    centre0, point = np.array([110.0, 120.0]), np.array([122.0, 118.0])
+    distractor = np.array([112.0, 160.0])
+    frames, truth = [], []
+    for t in range(14):
+        centre = centre0 + min(t, 9) * np.array([2.5, 0.6])
+        angle = np.radians(1.5 * min(t, 9))
+        scene = _scene(centre, angle, colour=pale, distractor=distractor)
+        truth.append(_moved(point, centre0, centre, angle))
+        if 2 <= t <= 7:  # the rod comes over the point and pushes on with the box
+            scene = _shaded_rod(scene, truth[-1][0] + 2.0)
+        elif t == 8:
+            scene = _shaded_rod(scene, truth[-1][0] + 16.0)
+        frames.append(scene)
+    errors = _run(frames, truth)
+    assert errors.max() <= 2.0, errors
+    assert errors[-3:].max() < 0.3, errors
+
+
+def test_the_rod_mask_takes_the_shaded_rod_and_no_face():
+    """The rod is the region of its colour, shaded, reaching the image's border; a face of
+    the rod's colour lit from above, a dark grey object and the table are not rod."""
+    from vfmpc.control.tracking import ROD_RGB, _lab, _rod_chroma, _rod_mask
+
+    lit = tuple(int(round(255 * 0.95 * v)) for v in ROD_RGB)
+    frame = _scene(np.array([116.0, 130.0]), 0.2, colour=lit, distractor=np.array([170.0, 60.0]))  # under the rod
+    dark = np.array([[150, 180], [200, 180], [200, 220], [150, 220]], np.int32)
+    cv2.fillPoly(frame, [dark], (22, 22, 22))
+    frame = _shaded_rod(frame, 140.0)
+    rod = _rod_mask(_lab(frame), _rod_chroma(ROD_RGB), 1)
+    band = np.zeros_like(rod)
+    band[:200, 131:150] = True
+    assert rod[band].mean() > 0.97
+    assert not rod[:, :120].any() and not rod[:, 160:].any()
+
+
+def test_the_rod_colour_is_the_simulator_s(env):
+    import mujoco
+
+    from vfmpc.control.tracking import ROD_RGB
+
+    geom = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_GEOM, "pusher_rod")
+    assert np.allclose(env.model.geom_rgba[geom, :3], ROD_RGB)
+
+
 def test_a_same_coloured_distractor_beside_the_push_is_not_followed():
     centre0, point = np.array([100.0, 110.0]), np.array([112.0, 104.0])
     distractor = np.array([150.0, 140.0])
@@ -168,6 +235,10 @@ def test_bad_input_names_the_argument():
         FlowTracker(TASK, size=8)
     with pytest.raises(ValueError, match="radius"):
         FlowTracker(TASK, radius=-1.0)
+    with pytest.raises(ValueError, match="rod_rgb"):
+        FlowTracker(TASK, rod_rgb=(1.0, 2.0))
+    with pytest.raises(ValueError, match="rod_rgb"):
+        FlowTracker(TASK, rod_rgb="white")
     with pytest.raises(ValueError, match="tracker"):
         make_tracker("magic", 64)
     with pytest.raises(ValueError, match="points"):

@@ -223,7 +223,7 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
         assert (tmp_path / f"{name}.json").read_text() == (TASKS_DIR / f"{name}.json").read_text()
 
 
-@pytest.mark.parametrize("name", ["track", "track_tune"])
+@pytest.mark.parametrize("name", ["track", "track_tune", "track_occlude_tune"])
 def test_tracking_suites_start_as_the_generator_draws_them(name):
     """The first tasks (push, hide, sweep: a ground-truth servo push checks that the rod hides
     the point) drawn again equal the committed ones (the whole suites: ``python -m
@@ -233,6 +233,23 @@ def test_tracking_suites_start_as_the_generator_draws_them(name):
     drawn = make_suite(name, count=3)["tasks"]
     committed = json.loads((TASKS_DIR / f"{name}.json").read_text())["tasks"][:3]
     assert json.loads(json.dumps(drawn)) == committed
+
+
+def test_the_occluding_suite_holds_pale_targets_beside_their_twins_under_the_rod():
+    """``track_occlude_tune``: hide and sweep pushes only, every target pale (most within a
+    few per cent of the rod's colour), each with a same-coloured distractor, every shape."""
+    from vfmpc.eval.make_suites import ROD_RGB
+
+    suite = load_tasks("track_occlude_tune")
+    assert len(suite.tasks) == 24
+    assert {t.name.split("_")[1] for t in suite.tasks} == {"hide", "sweep"}
+    assert {t.objects[0]["shape"] for t in suite.tasks} == {"box", "cylinder", "L", "T"}
+    for task in suite.tasks:
+        rgb = np.asarray(task.objects[0]["rgba"][:3])
+        assert rgb.min() >= 0.55, task.name
+        assert any(o["rgba"] == task.objects[0]["rgba"] for o in task.objects[1:]), task.name
+    near = [np.abs(np.asarray(t.objects[0]["rgba"][:3]) - ROD_RGB).max() <= 0.07 for t in suite.tasks]
+    assert sum(near) >= 12
 
 
 def test_tracking_suites_cover_what_a_scene_holds(env):

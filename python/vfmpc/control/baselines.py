@@ -3,7 +3,7 @@
 - ``RandomPolicy``: uniform actions in ``[-1, 1]^A``.
 - ``MoveToGoal``: servo the end effector to the goal pixel through the calibrated camera.
 - ``Servo``: move the end effector along the (calibrated) vector from the tracked designated
-  pixel to its goal, replanning every step with optical-flow tracking.
+  pixel to its goal, replanning every step with the tracker (``FlowTracker``).
 - ``OracleMPC``: the visual-MPC CEM schedule with the true simulator (state cloned per sample)
   as the model, scored by the true final pixel distance: the upper bound of planning with H=3.
 - ``DoNothing``: the "initial pixel position" row of Table I.
@@ -111,7 +111,7 @@ class MoveToGoal(Controller):
 
 class Servo(Controller):
     """Move the end effector along the calibrated vector from the tracked (first) designated
-    pixel to its goal, re-tracking with optical flow and replanning every step."""
+    pixel to its goal, re-tracking (``FlowTracker``) and replanning every step."""
 
     name = "servo"
     uses_tracker = True

@@ -5,7 +5,7 @@ video model once on the batch to get the CDNA flow of every sample, pushes a one
 distribution at each designated pixel through that flow in Rust (``vfmpc.score_cdna``) and
 scores how much probability lands on the goal (``cost="logprob"``, the paper) or the expected
 distance to it (``cost="distance"``). After ``J`` rounds it executes the first action of the
-best sample. Between steps the designated pixels are tracked with optical flow; that runs on a
+best sample. Between steps the designated pixels are tracked (``FlowTracker``); that runs on a
 worker thread while the model evaluates the first batch (the model's predictions depend on the
 images and actions, not on the pixels), as the paper overlapped flow on the CPU with the GPU.
 """

@@ -22,7 +22,10 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    passing over it), or nearer the face's colour than anything around it was (a pale rod
    over a pale face), are left out where the face is expected, and blobs that disagree with
    the template (a same-coloured object come close) are left out of the rigid fits. The
-   candidate that agrees best with the template, less a cost for a far jump, wins; holding
+   pusher rod is known by its colour (``rod_rgb``): pixels of the rod's colour at their
+   lightness, shaded as an upright cylinder is, in regions reaching the image's border, hide
+   what is under them even when the face has the rod's colour. The candidate that agrees
+   best with the template, less a cost for a jump beyond ``_FREE_JUMP`` px, wins; holding
    still competes at a discount, and the track holds while nothing converges (the point
    hidden) and registers again once the face is seen.
 3. **Round faces** (a cylinder's top) only translate: a uniformly coloured cylinder's turning
@@ -130,12 +133,20 @@ _MATCH_PRIOR = 0.002  # template-match score lost per (task px)^2 away from the 
 _MATCH_TURNS = (0.0,)  # degrees the template is turned by for matching
 _START_TURNS = (-20.0, 20.0)  # and the prediction, for more registration starts (a fast turn)
 _MIN_VISIBLE = 0.15  # least share of the template a registration must see
+_FREE_JUMP = 1.5  # task px a candidate may lie from the prediction and the last estimate at no cost
 _HOLD_DISCOUNT = 0.1  # how much worse than the unmoved template a far move may agree
 _REFINE_GAIN = 0.002  # agreement an affine refinement must add to replace the rigid fit
 _REFINE_MOVE = 0.5  # task px it may move a point at most
 _LEARN_TURN = 8.0  # degrees a face must have turned before its foreshortening is read off
 _LEARN_SCORE = 0.8  # agreement of an affine fit that the foreshortening is learnt from
 _PALETTE_BIN = 8  # RGB levels per palette bin
+# The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
+# appearance, the one thing in the scene the tracker may know beforehand.
+ROD_RGB = (0.93, 0.93, 0.9)
+_ROD_CHROMA = 1.0  # Lab (a, b) distance from the rod's shaded colour within which a pixel may be rod
+# Lab lightness the rod is seen at: its upright side is never lit like a top face, nor as dark
+# as a dark object (all dark colours are near grey, so chroma tells nothing there).
+_ROD_LIGHTNESS = (30.0, 75.0)
 
 
 def _size_opencv_pool() -> None:
@@ -183,6 +194,33 @@ def _known(palette: np.ndarray, rgb: np.ndarray, channel: np.ndarray, width: int
     q = rgb // _PALETTE_BIN
     new = ~palette[q[..., 0], q[..., 1], q[..., 2]] | ((channel > 0.15) & (channel < 0.85))
     return cv2.morphologyEx(new.astype(np.uint8), cv2.MORPH_OPEN, np.ones((width, width), np.uint8)) == 0
+
+
+def _rod_chroma(rgb: Sequence[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Lab lightness, a and b of the colour ``rgb`` shaded from black to fully lit: the
+    chroma a shaded surface of that colour has at each lightness."""
+    shades = np.linspace(0.02, 1.0, 50, dtype=np.float32)[:, None] * np.asarray(rgb, np.float32)[None]
+    lab = cv2.cvtColor(shades[None], cv2.COLOR_RGB2Lab)[0].astype(np.float64)
+    return lab[:, 0], lab[:, 1], lab[:, 2]
+
+
+def _rod_mask(lab: np.ndarray, chroma: tuple[np.ndarray, np.ndarray, np.ndarray], grow: int) -> np.ndarray:
+    """bool [h, w]: the pusher rod — pixels of the rod's colour at their lightness (not lit
+    like a top face) in regions that reach the image's border (the rod stands up out of the
+    picture; the objects lie in the bin), grown by ``grow`` pixels for the blended edges."""
+    lightness, a, b = chroma
+    expected_a = np.interp(lab[..., 0], lightness, a)
+    expected_b = np.interp(lab[..., 0], lightness, b)
+    like = (np.hypot(lab[..., 1] - expected_a, lab[..., 2] - expected_b) <= _ROD_CHROMA) \
+        & (lab[..., 0] >= _ROD_LIGHTNESS[0]) & (lab[..., 0] <= _ROD_LIGHTNESS[1])
+    count, labels = cv2.connectedComponents(like.astype(np.uint8), connectivity=4)
+    if count <= 1:
+        return np.zeros(like.shape, bool)
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    rod = np.isin(labels, edge[edge > 0])
+    if grow > 0 and rod.any():
+        rod = cv2.dilate(rod.astype(np.uint8), np.ones((2 * grow + 1,) * 2, np.uint8)) > 0
+    return rod
 
 
 def _angle(linear: np.ndarray) -> float:
@@ -251,10 +289,13 @@ class FlowTracker:
     search: task pixels around the prediction searched by template matching each update.
     occlusion: face-channel difference above which a pixel disagrees with the template.
     jump_cost: agreement lost per (task px)² a candidate lies from both the prediction and
-        the previous estimate.
+        the previous estimate, beyond the first 1.5 px (a push moves a point that far in
+        one step; a same-coloured neighbour lies further).
     max_turn: the largest turn, in degrees per update, taken as real.
     refine: try an affine refinement after the rigid fit (and learn the foreshortening).
     learn_shape: learn each face's foreshortening from its affine motion.
+    rod_rgb: the pusher rod's colour (``ROD_RGB``, the simulator's): where the rod is seen it
+        hides what lies beneath, whatever the colour of the face; ``None``: no rod known.
     """
 
     def __init__(
@@ -270,6 +311,7 @@ class FlowTracker:
         max_turn: float = 60.0,
         refine: bool = True,
         learn_shape: bool = True,
+        rod_rgb: Sequence[float] | None = ROD_RGB,
     ):
         if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 8:
             raise ValueError(f"image_size: expected an int >= 8, got {image_size!r}")
@@ -293,6 +335,14 @@ class FlowTracker:
         self.max_turn = float(max_turn)
         self.refine = bool(refine)
         self.learn_shape = bool(learn_shape)
+        if rod_rgb is not None:
+            rod = np.asarray(rod_rgb, np.float64) if not isinstance(rod_rgb, str) else np.zeros(0)
+            if rod.shape != (3,) or not np.all((rod >= 0) & (rod <= 1)):
+                raise ValueError(f"rod_rgb: expected three numbers in [0, 1] or None, got {rod_rgb!r}")
+            self.rod_rgb: tuple[float, float, float] | None = (float(rod[0]), float(rod[1]), float(rod[2]))
+            self._rod_chroma = _rod_chroma(self.rod_rgb)
+        else:
+            self.rod_rgb = None
         self.pixels = np.zeros((0, 2))
         self.last_update_s = 0.0
         self._faces: list[_Face] = []
@@ -414,9 +464,15 @@ class FlowTracker:
         start = time.perf_counter()
         frame = self._prepare(frame)
         pixels = np.empty((len(self._anchors), 2))
+        if any(not f.background for f in self._faces):
+            lab = _lab(frame)
+            rod = None
+            if self.rod_rgb is not None:
+                rod = _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
+            for face in self._faces:
+                if not face.background:
+                    self._follow(face, frame, lab, rod)
         for face in self._faces:
-            if not face.background:
-                self._follow(face, frame)
             pixels[face.anchors] = _apply(face.warp, self._anchors[face.anchors])[:, ::-1]
         self.pixels = rescale_pixels(pixels, self.size, self.image_size)
         self.last_update_s = time.perf_counter() - start
@@ -445,15 +501,17 @@ class FlowTracker:
         out[:, 2] = local[:, 2] - local[:, :2] @ face.origin + lo
         return out
 
-    def _follow(self, face: _Face, frame: np.ndarray) -> None:
+    def _follow(self, face: _Face, frame: np.ndarray, lab: np.ndarray, rod: np.ndarray | None) -> None:
         predicted = _compose(face.step, face.warp)  # the last step's motion again
         region = self._region(face, predicted, self.search * self.scale)
         if region is None:
             return
         lo, hi = region
         crop = frame[lo[1]:hi[1], lo[0]:hi[0]]
-        channel = _face_channel(_lab(crop), face.seed, face.scale)
+        channel = _face_channel(lab[lo[1]:hi[1], lo[0]:hi[0]], face.seed, face.scale)
         known = _known(face.palette, crop, channel, max(3, int(round(self.scale)) + 1))
+        if rod is not None:
+            known &= ~rod[lo[1]:hi[1], lo[0]:hi[0]]
         matched = self._match(face, channel, predicted, lo)
         # A round face turns unseen: it only translates.
         motion = cv2.MOTION_TRANSLATION if face.round else cv2.MOTION_EUCLIDEAN
@@ -473,6 +531,7 @@ class FlowTracker:
             if refined is None or abs(_angle(_compose(refined, _inverse(face.warp))[:, :2])) > self.max_turn:
                 continue
             jump = min(np.abs(_apply(refined - guess, anchors)).max() for guess in (predicted, face.warp)) / self.scale
+            jump = max(jump - _FREE_JUMP, 0.0)
             score = self._agreement(face, channel, known, refined, lo) - self.jump_cost * jump**2
             if score > best_score:
                 best, best_score = refined, score

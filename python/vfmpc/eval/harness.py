@@ -1,9 +1,9 @@
 """``vfmpc eval``: closed-loop evaluation of visual MPC and the baselines on task files — the
-paper's Table I, measured from the simulator's ground truth (with the optical-flow estimate
-that the paper reported beside it).
+paper's Table I, measured from the simulator's ground truth (with the tracker's estimate beside
+it, as the paper reported its optical-flow one).
 
 Every episode of every method is also tracked by an independent ``FlowTracker`` (the
-"measurement" tracker), so the table shows the flow-estimated final distance and the tracking
+"measurement" tracker), so the table shows the tracker-estimated final distance and the tracking
 error against ground truth for all methods, whatever the controller itself uses.
 
 The methods and their options are ``vfmpc.eval.methods``; one episode and its metrics are

@@ -34,6 +34,11 @@ passing between the camera and the point ("hide": pushing away from the camera, 
 front; "sweep": the rod moves across in front of a point), checked by a ground-truth servo
 push that hides the point for at least one step; every camera; and two-point tasks that turn
 an elongated box or a T about its centre. The task's kind ends its name (``track03_hide``).
+``track_occlude_tune`` — 24 tasks for choosing tracker settings against the pusher rod (it has
+no held-out twin: report on ``track``): drawn like ``track``'s hide and sweep tasks, but every
+target is pale — two in three within a few per cent of the near-white rod's colour, the others
+a pale tint — with a distractor of its own colour beside the push, so that the rod passing over the
+point looks like the face and a same-coloured face lies next to it.
 """
 from __future__ import annotations
 
@@ -53,7 +58,9 @@ IMAGE_SIZE = 64
 STEPS = 15
 SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017, "mixed": 9017, "mixed_tune": 11017,
                # The tracking suites' seeds were taken before the mixed ones; their generator differs.
-               "track": 9017, "track_tune": 11017}
+               "track": 9017, "track_tune": 11017,
+               # Seeds neither tracking suite nor the third check draw (13017) used.
+               "track_occlude_tune": 15017}
 # Suites built by _push_task (the others by _rotate_task or, the tracking suites, their own),
 # and those of them with mixed objects.
 PUSH_SUITES = ("default", "tune", "mixed", "mixed_tune")
@@ -64,8 +71,9 @@ MIXED_DISTRACTORS = (1, 2)
 # Distractor gaps (m) beyond the target's footprint circle and between objects: close enough
 # to be clutter in a 0.36 m bin (the default suites' 0.06 + 0.04 seldom leaves room).
 MIXED_CLEARANCE = (0.02, 0.015)
-TRACK_SUITES = ("track", "track_tune")
+TRACK_SUITES = ("track", "track_tune", "track_occlude_tune")
 TRACK_TASKS = 24
+OCCLUDE_TASKS = 24
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 
 
@@ -306,6 +314,7 @@ TRACK_COLOURS = ("bright", "dark", "grey", "low_contrast")
 # a low-contrast object is close to.
 TABLE_RGB = np.array([0.42, 0.42, 0.44])
 WALL_RGB = np.array([0.62, 0.6, 0.56])
+ROD_RGB = np.array([0.93, 0.93, 0.9])  # the pusher rod's
 _CHECK_SIZE = 256  # segmentation resolution of the visibility checks
 
 
@@ -327,6 +336,11 @@ def _colour(rng: np.random.Generator, kind: str) -> np.ndarray:
         base = TABLE_RGB if rng.random() < 0.6 else WALL_RGB
         step = rng.normal(size=3)
         return np.clip(base + u(0.05, 0.1) * step / np.linalg.norm(step), 0.0, 1.0)
+    if kind == "pale":  # two in three within a few per cent of the rod's colour, else a pale tint
+        if rng.random() < 2 / 3:
+            step = rng.normal(size=3)
+            return np.clip(ROD_RGB + u(0.0, 0.07) * step / np.linalg.norm(step), 0.0, 1.0)
+        return np.array(colorsys.hsv_to_rgb(u(0, 1), u(0.0, 0.25), u(0.75, 1.0)))
     raise ValueError(f"colour: unknown colour class {kind!r}")
 
 
@@ -389,16 +403,16 @@ def _designated_point(rng: np.random.Generator, shape: str, size: list[float], n
 
 
 def _distractors(rng: np.random.Generator, rgb: np.ndarray, pos: np.ndarray, radius: float,
-                 direction: np.ndarray, pusher: np.ndarray) -> list[dict[str, Any]]:
-    """Half the time a distractor of the target's own colour 1-3 cm beside the push line;
-    else (or as well) a random one elsewhere."""
+                 direction: np.ndarray, pusher: np.ndarray, beside: bool = False) -> list[dict[str, Any]]:
+    """Half the time (always with ``beside``) a distractor of the target's own colour 1-3 cm
+    beside the push line; else (or as well) a random one elsewhere."""
     from vfmpc.sim import objects as lib
     from vfmpc.sim.scene import BIN_HALF
 
     placed = [(pos, radius), (pusher, 0.02)]
     out = []
     wanted = []
-    if rng.random() < 0.5:
+    if rng.random() < 0.5 or beside:
         wanted.append("beside")
     if rng.random() < 0.6:
         wanted.append("anywhere")
@@ -458,15 +472,19 @@ def _servo_hides(env: Any, task: dict[str, Any]) -> tuple[int, bool]:
     return count, not last
 
 
-def _track_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
-    """Task ``index`` of a tracking suite (see the module docstring)."""
+def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = False) -> dict[str, Any]:
+    """Task ``index`` of a tracking suite (see the module docstring); with ``occlude``, of
+    ``track_occlude_tune`` (hide or sweep, a pale target, a same-coloured distractor beside)."""
     from vfmpc.sim import objects as lib
     from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
 
     kind = TRACK_KINDS[index % len(TRACK_KINDS)]
     colour_class = TRACK_COLOURS[(index // 4) % len(TRACK_COLOURS)]
+    if occlude:
+        kind, colour_class = ("hide", "sweep")[index % 2], "pale"
     while True:
-        shape = TRACK_SHAPES[index % len(TRACK_SHAPES)]
+        # (occluding tasks alternate hide and sweep: each kind meets every shape)
+        shape = TRACK_SHAPES[(index // 2 if occlude else index) % len(TRACK_SHAPES)]
         if kind == "rotate":
             shape = "box" if rng.random() < 0.5 else "T"
         size = _size(rng, shape, elongated=kind == "rotate")
@@ -513,7 +531,10 @@ def _track_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any
             continue
         target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.3)),
                                    float(rng.uniform(0.4, 1.0)))
-        objects = [_object_dict(target, pos, yaw)] + _distractors(rng, rgb, pos, radius, direction, pusher)
+        objects = [_object_dict(target, pos, yaw)] + _distractors(rng, rgb, pos, radius, direction, pusher,
+                                                                  beside=occlude)
+        if occlude and (len(objects) < 2 or objects[1]["rgba"] != objects[0]["rgba"]):
+            continue  # the same-coloured distractor did not fit beside the push
         scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
         try:
             env.reset(seed=index, options={"scene": scene})
@@ -569,6 +590,9 @@ DESCRIPTIONS = {
     "hiding the point (hide, sweep); two-point turns (rotate); generated by python -m vfmpc.eval.make_suites",
     "track_tune": "24 tracking tasks drawn like 'track' from another seed, for choosing tracker "
     "settings (report on 'track'); generated by python -m vfmpc.eval.make_suites",
+    "track_occlude_tune": "24 tracking tasks for choosing tracker settings against the pusher rod "
+    "(report on 'track'): hide and sweep pushes of pale targets (the near-white rod's colours) with "
+    "a same-coloured distractor beside; generated by python -m vfmpc.eval.make_suites",
 }
 
 
@@ -578,12 +602,12 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
     rng = np.random.default_rng(SUITE_SEEDS[name])
     env = PushEnv(image_size=IMAGE_SIZE)
     if count is None:
-        count = TRACK_TASKS if name in TRACK_SUITES else 10
+        count = OCCLUDE_TASKS if name == "track_occlude_tune" else TRACK_TASKS if name in TRACK_SUITES else 10
     try:
         if name in PUSH_SUITES:
             tasks = [_push_task(env, rng, i, mixed=name in MIXED_SUITES) for i in range(count)]
         elif name in TRACK_SUITES:
-            tasks = [_track_task(env, rng, i) for i in range(count)]
+            tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune") for i in range(count)]
         else:
             tasks = [_rotate_task(env, rng, i) for i in range(count)]
     finally:

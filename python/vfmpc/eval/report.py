@@ -89,7 +89,7 @@ def _pm(stats: Mapping[str, float]) -> str:
 def format_table(summary: Mapping[str, Any]) -> str:
     methods = summary["methods"]
     rotation = any("angle_error_final_deg" in m for m in methods.values())
-    header = ["method", "final dist (px, truth)", "flow estimate", "final/initial", "along / across",
+    header = ["method", "final dist (px, truth)", "tracker estimate", "final/initial", "along / across",
               "track err (px)"]
     if rotation:
         header += ["angle err (deg)", "right way"]
@@ -123,7 +123,8 @@ def format_table(summary: Mapping[str, Any]) -> str:
         lines.append(
             f"initial distance {_pm(first['initial_distance'])} px over {n} episodes; "
             "along / across: mean |final error| along the start-to-goal line and across it; "
-            "track err: optical-flow estimate vs ground truth at the last step (max over all steps)"
+            "tracker estimate / track err: the independent FlowTracker's (face registration to the first frame) "
+            "final distance, and its error against the ground truth at the last step (max over all steps)"
         )
     return "\n".join(lines)
 
