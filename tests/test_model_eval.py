@@ -87,6 +87,8 @@ def test_default_checkpoint_ships_loads_and_predicts():
     states = np.zeros((2, 3), np.float32)
     actions = rng.uniform(-1, 1, (4, 3, 2)).astype(np.float32)
     out = pred.predict_flows(images, states, actions)
-    assert out.kernels.shape == (4, 3, 5, 5, 5) and out.masks.shape == (4, 3, 6, 64, 64)
+    masks = pred.config.num_masks
+    assert masks == 10  # the session-8 checkpoint (RECIPE.md)
+    assert out.kernels.shape == (4, 3, masks, 5, 5) and out.masks.shape == (4, 3, masks + 1, 64, 64)
     np.testing.assert_allclose(out.masks.sum(axis=2), 1.0, atol=1e-5)
     assert np.isfinite(out.images).all()
