@@ -452,9 +452,10 @@ def test_kept_snapshots_are_the_weights_of_their_steps(tmp_path, train_set, val_
     keeps adding them, and the snapshot of the last step is that step's model.pt."""
     from vfmpc.model.train import snapshot_path
 
-    train(tmp_path, CONFIG, settings(steps=4, checkpoint_every=1, keep_weights_every=2), train_set, val_set,
+    # checkpoint_every 3 is no divisor of 2: every kept step is saved all the same
+    train(tmp_path, CONFIG, settings(steps=4, checkpoint_every=3, keep_weights_every=2), train_set, val_set,
           progress=False)
-    train(tmp_path, CONFIG, settings(steps=6, checkpoint_every=1, keep_weights_every=2), train_set, val_set,
+    train(tmp_path, CONFIG, settings(steps=6, checkpoint_every=3, keep_weights_every=2), train_set, val_set,
           resume=True, progress=False)
     kept = sorted(p.name for p in (tmp_path / "snapshots").iterdir())
     assert kept == [snapshot_path(tmp_path, s).name for s in (2, 4, 6)]
@@ -484,3 +485,15 @@ def test_resuming_a_finished_run_takes_no_step_and_writes_strict_json(tmp_path, 
     assert again.step == 2 and summary["step"] == 2 and summary["last_loss"] is None
     after = weights(tmp_path / "model.pt")
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_a_resumed_fine_tune_keeps_its_init_in_config_json(tmp_path, train_set, val_set):
+    import json
+
+    base, tuned = tmp_path / "base", tmp_path / "tuned"
+    train(base, CONFIG, settings(steps=2), train_set, val_set, progress=False)
+    init = str(base / "model.pt")
+    train(tuned, CONFIG, settings(steps=2, init_from=init), train_set, val_set, progress=False)
+    train(tuned, CONFIG, settings(steps=4), train_set, val_set, resume=True, progress=False)
+    recorded = json.loads((tuned / "config.json").read_text())["train"]
+    assert recorded["init_from"] == init and recorded["steps"] == 4

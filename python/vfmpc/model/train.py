@@ -20,6 +20,7 @@ import csv
 import functools
 import dataclasses
 import hashlib
+import json
 import math
 import os
 import random
@@ -560,7 +561,18 @@ def validation_due(run: TrainingRun) -> bool:
 
 
 def checkpoint_due(run: TrainingRun, stop: bool) -> bool:
-    return run.step % run.settings.checkpoint_every == 0 or run.step == run.settings.steps or stop
+    keep = run.settings.keep_weights_every  # a kept snapshot is written with a checkpoint
+    return (run.step % run.settings.checkpoint_every == 0 or run.step == run.settings.steps or stop
+            or bool(keep and run.step % keep == 0))
+
+
+def _recorded_init(config_path: Path) -> str | None:
+    """The ``init_from`` an earlier sitting of this run recorded in its config.json (None: none
+    recorded, or no readable file)."""
+    try:
+        return json.loads(config_path.read_text())["train"].get("init_from")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
 
 
 def write_summary(run: TrainingRun, finished: bool, last_loss: float, val: dict[str, float], elapsed: float) -> None:
@@ -599,7 +611,10 @@ def train(
     log = CsvLog(out / LOG_NAME, run.start_step if resume else None) if ranks.main else None
     board = open_tensorboard(out) if tensorboard and ranks.main else None
     if ranks.main:
-        write_json_atomic(out / "config.json", {"model": config.to_dict(), "train": _settings_dict(settings),
+        recorded = _settings_dict(settings)
+        if resume and settings.init_from is None:  # a resumed fine-tune still started from its --init weights
+            recorded["init_from"] = _recorded_init(out / "config.json")
+        write_json_atomic(out / "config.json", {"model": config.to_dict(), "train": recorded,
                                                 "parameters": count_parameters(run.model)})
 
     sampler = StepBatchSampler(run.start_step, settings.steps, len(train_set), settings.batch, ranks.rank, ranks.world, settings.seed)  # type: ignore[arg-type]
