@@ -1,5 +1,6 @@
 """The CDNA action-conditioned video prediction network (Finn, Goodfellow & Levine 2016) with
-the changes of Finn & Levine 2017: layer normalisation after every layer and C = 5 masks.
+the changes of Finn & Levine 2017: layer normalisation after every layer and C masks
+(num_masks; 5 by default as in the paper's code, the shipped checkpoint has 10).
 
 One call of :meth:`CDNA.step` consumes the current image, state and action and returns the
 flow that maps the current image to the next one, the next image (that flow applied to the
