@@ -72,12 +72,8 @@ def _version() -> str:
     return f"vfmpc {__version__}"
 
 
-def _one_line(exc: BaseException) -> str:
-    return " ".join(line.strip() for line in str(exc).splitlines() if line.strip()) or type(exc).__name__
-
-
 def main(argv: list[str] | None = None) -> int:
-    from vfmpc.errors import UserError
+    from vfmpc.errors import UserError, one_line
 
     argv = sys.argv[1:] if argv is None else argv
     parser = ArgumentParser(prog="vfmpc", description=DESCRIPTION, epilog=EPILOG, formatter_class=HelpFormatter)
@@ -99,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(module.run(args) or 0)
     except UserError as exc:
-        print(f"vfmpc {name}: error: {_one_line(exc)}", file=sys.stderr)
+        print(f"vfmpc {name}: error: {one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"vfmpc {name}: interrupted", file=sys.stderr)

@@ -10,7 +10,7 @@ from __future__ import annotations
 from contextlib import contextmanager
 from typing import Iterator
 
-__all__ = ["UserError", "InputError", "InputNotFoundError", "user_input"]
+__all__ = ["UserError", "InputError", "InputNotFoundError", "one_line", "user_input"]
 
 
 class UserError(Exception):
@@ -36,3 +36,9 @@ def user_input() -> Iterator[None]:
         raise
     except ValueError as exc:
         raise InputError(str(exc)) from exc
+
+
+def one_line(exc: BaseException) -> str:
+    """``exc``'s message as the one line the command line prints (its lines joined; the class
+    name when it has no message)."""
+    return " ".join(line.strip() for line in str(exc).splitlines() if line.strip()) or type(exc).__name__

@@ -804,7 +804,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """The entry ``torchrun`` starts (``python -m vfmpc.model.train``): the same options and the
     same one-line errors as ``vfmpc train``."""
-    from vfmpc.errors import UserError
+    from vfmpc.errors import UserError, one_line
 
     parser = argparse.ArgumentParser(prog="python -m vfmpc.model.train", description=__doc__.split("\n")[0])
     add_arguments(parser)
@@ -812,7 +812,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return run(args)
     except UserError as exc:
-        print(f"{parser.prog}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        print(f"{parser.prog}: error: {one_line(exc)}", file=sys.stderr)
         return 2
 
 
