@@ -176,3 +176,24 @@ def test_demo_limit_runs_only_the_first_tasks(tmp_path, capsys, monkeypatch):
     assert "1 tasks of suite 'default'" in capsys.readouterr().out
     rc, err = run_cli(["demo", "--limit", "0", "--out", str(tmp_path)], capsys)
     assert rc == 2 and "limit: expected >= 1" in err
+
+
+def _raise_two_line_error(*args, **kwargs):
+    raise ValueError("first line of the message\n  second line of it")
+
+
+@pytest.mark.parametrize("argv, module, name", [
+    (["eval", "--tasks", "default", "--methods", "visual_mpc", "--backend", "eager"], "vfmpc.eval.harness", "check_model_arguments"),
+    (["demo", "--methods", "visual_mpc", "--backend", "eager"], "vfmpc.eval.harness", "check_model_arguments"),
+    (["model-eval", "--tasks", "default", "--backend", "eager", "--json", "m.json"], "vfmpc.eval.model_eval", "check_model_arguments"),
+    (["serve", "--backend", "eager", "--port", "0"], "vfmpc.serve.cli", "check_model_arguments"),
+], ids=["eval", "demo", "model-eval", "serve"])
+def test_a_several_line_user_error_is_printed_on_one_line(argv, module, name, capsys, monkeypatch, tmp_path):
+    import importlib
+
+    monkeypatch.setenv("VFMPC_THREADS", "1")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(importlib.import_module(module), name, _raise_two_line_error)
+    rc, err = run_cli(argv, capsys)
+    assert rc == 2, err
+    assert err == f"vfmpc {argv[0]}: error: first line of the message second line of it\n"

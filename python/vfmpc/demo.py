@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vfmpc.errors import one_line
 from vfmpc.eval.harness import check_run_arguments, evaluate_suite
 from vfmpc.eval.model_options import add_model_arguments
 from vfmpc.eval.methods import METHODS, parse_methods
@@ -62,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         methods = parse_methods(args.methods)
         suite = check_run_arguments(args, suite, methods)
     except ValueError as exc:
-        print(f"vfmpc demo: error: {exc}", file=sys.stderr)
+        print(f"vfmpc demo: error: {one_line(exc)}", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

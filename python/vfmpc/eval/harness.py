@@ -24,7 +24,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from vfmpc.control.tracking import TRACKERS
-from vfmpc.errors import InputError
+from vfmpc.errors import InputError, one_line
 from vfmpc.eval.episode import CachedCameraEnv, EpisodeTrace, EvalConfig, run_episode
 from vfmpc.eval.methods import METHODS, MethodSpec, make_controller, parse_methods
 from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
@@ -248,7 +248,7 @@ def _report_only(args: argparse.Namespace) -> int:
     try:
         merged = merge_summaries([_read_json(path, "report") for path in args.report])
     except ValueError as exc:
-        print(f"vfmpc eval: error: {exc}", file=sys.stderr)
+        print(f"vfmpc eval: error: {one_line(exc)}", file=sys.stderr)
         return 2
     print(format_report(merged))
     if args.json:
@@ -299,7 +299,7 @@ def _compare_only(args: argparse.Namespace) -> int:
         bootstrap = {"seed": args.seed} if args.resamples is None else {"seed": args.seed, "resamples": args.resamples}
         results = [compare_methods(a, b, la, lb, a_name=path_a, b_name=path_b, **bootstrap) for la, lb in pairs]
     except ValueError as exc:
-        print(f"vfmpc eval: error: {exc}", file=sys.stderr)
+        print(f"vfmpc eval: error: {one_line(exc)}", file=sys.stderr)
         return 2
     print("\n\n".join(format_comparison(r) for r in results))
     if args.json:
@@ -339,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
         methods = parse_methods(args.methods, config)
         suite = check_run_arguments(args, suite, methods)
     except ValueError as exc:
-        print(f"vfmpc eval: error: {exc}", file=sys.stderr)
+        print(f"vfmpc eval: error: {one_line(exc)}", file=sys.stderr)
         return 2
     summary = evaluate_suite(
         suite,

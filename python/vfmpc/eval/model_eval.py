@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
 
-from vfmpc.errors import InputError, user_input
+from vfmpc.errors import InputError, one_line, user_input
 from vfmpc.files import write_json_atomic
 from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
 from vfmpc.eval.tasks import BUILTIN_SUITES
@@ -208,7 +208,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             check_model_arguments(args)
         except ValueError as exc:
-            print(f"vfmpc model-eval: error: {exc}", file=sys.stderr)
+            print(f"vfmpc model-eval: error: {one_line(exc)}", file=sys.stderr)
             return 2
         return _run_motion(args, horizons[0])
     seq_len = CONTEXT_FRAMES + max(horizons)

@@ -12,6 +12,7 @@ import socket
 import sys
 from pathlib import Path
 
+from vfmpc.errors import one_line
 from vfmpc.eval.model_options import add_model_arguments, check_model_arguments
 from vfmpc.eval.tasks import BUILTIN_SUITES, load_tasks
 
@@ -59,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
             check_model_arguments(args)
         sock = _listen(args.host, args.port)
     except ValueError as exc:
-        print(f"vfmpc serve: error: {exc}", file=sys.stderr)
+        print(f"vfmpc serve: error: {one_line(exc)}", file=sys.stderr)
         return 2
     import uvicorn
 
