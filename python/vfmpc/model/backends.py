@@ -1,6 +1,8 @@
 """How a :class:`~vfmpc.model.predictor.VideoPredictor` runs its rollout.
 
-* ``eager``: :class:`~vfmpc.model.rollout.FlowRollout` in PyTorch, op by op (the reference).
+* ``eager``: :class:`~vfmpc.model.rollout.FlowRollout` in PyTorch, op by op, with the shifted
+  CDNA operator (``apply_cdna_shifted``; the artefacts are checked against the grouped-convolution
+  one, ``apply_cdna``, which training uses).
 * ``compiled``: the rollout exported with ``torch.export`` (M a dynamic dimension, H
   unrolled) and compiled ahead of time by TorchInductor (AOTInductor, weights frozen into
   the code) into one ``.pt2`` package per horizon. Loading a cached package takes well under a

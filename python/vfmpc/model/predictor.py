@@ -28,7 +28,7 @@ from vfmpc.model.backends import (
     EagerBackend,
     check_backend,
 )
-from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, LSTMStates, expand_batch
+from vfmpc.model.cdna import CDNA, CDNAConfig, CONTEXT_FRAMES, LSTMStates, apply_cdna_shifted, expand_batch
 from vfmpc.model.checkpoint import load_model
 from vfmpc.model.rollout import FlowRollout, output_names
 
@@ -107,7 +107,7 @@ class VideoPredictor:
         self.model = model.to(self.device).eval()
         self.source = source
         self.requested_backend = backend
-        self._eager = EagerBackend(FlowRollout(self.model).eval())
+        self._eager = EagerBackend(FlowRollout(self.model, apply_cdna_shifted).eval())
         self._backend: EagerBackend | ArtefactBackend = self._eager
         self._failed: set[tuple[str, int]] = set()  # (backend, horizon) that failed: served eager
         self._warned_samples = False
