@@ -13,12 +13,16 @@ Other jobs share the cores, so the candidates are timed in alternation: each rou
 every candidate of a cell once (median of ``--repeats`` calls), ratios are taken within a
 round, and the table gives the median and the range over ``--rounds`` rounds.
 
-Usage: python benches/model_speed.py [--rounds 3] [--repeats 3] [--json out.json]
+``--bf16`` adds a column that is not a backend: the eager rollout under bfloat16 autocast,
+with its largest difference from float32 eager.
+
+Usage: python benches/model_speed.py [--rounds 3] [--repeats 3] [--bf16] [--json out.json]
 Artefacts are built into the usual cache (``$VFMPC_CACHE``) the first time: minutes.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -33,7 +37,8 @@ import torch
 
 from vfmpc.model import CDNA, CDNAConfig, VideoPredictor
 from vfmpc.model.backends import BACKENDS, missing_requirement
-from vfmpc.model.cdna import CONTEXT_FRAMES, GroundTruthChooser
+from vfmpc.model.cdna import CONTEXT_FRAMES, GroundTruthChooser, apply_cdna_shifted
+from vfmpc.model.rollout import FlowRollout, output_names
 from vfmpc.model.train import TrainingLosses
 
 HORIZON = 3
@@ -71,8 +76,8 @@ def planning_inputs(cfg: CDNAConfig, m: int, seed: int = 0) -> tuple[np.ndarray,
 
 
 def models(checkpoint: str) -> dict[str, CDNA]:
-    """¼ width: the shipped checkpoint (or a fresh net of its shape); ½ width: a fresh net
-    (the cost does not depend on the weights)."""
+    """¼ width: the shipped checkpoint (or a fresh net of its shape); ½ width: a fresh net with
+    the same number of masks (the cost does not depend on the weights)."""
     from vfmpc.model.checkpoint import load_model
 
     try:
@@ -82,11 +87,32 @@ def models(checkpoint: str) -> dict[str, CDNA]:
         torch.manual_seed(0)
         quarter, name = CDNA(CDNAConfig(width=0.25)), "¼ (fresh)"
     torch.manual_seed(0)
-    return {name: quarter, "½ (fresh)": CDNA(CDNAConfig(width=0.5))}
+    half = CDNA(dataclasses.replace(quarter.config, width=0.5))
+    return {name: quarter, "½ (fresh)": half}
+
+
+BF16_PROBE = "eager-bf16"
+
+
+def bfloat16_probe(net: CDNA) -> Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, ...]]:
+    """predict_flows' eager rollout under ``torch.autocast(bfloat16)``: convolutions, matmuls
+    and the kernel head in bfloat16 (AMX-BF16 where the CPU has it), the rest as autocast
+    leaves it. A probe of what reduced precision would buy, not a backend: it differs from
+    float32 by about 1e-2 (its largest difference from eager is printed), far outside the
+    1e-4 every backend keeps."""
+    rollout = FlowRollout(net.eval(), apply_cdna_shifted).eval()
+
+    def run(images: np.ndarray, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+        ctx_img = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            outputs = rollout(ctx_img, torch.from_numpy(states), torch.from_numpy(actions))
+        return tuple(np.ascontiguousarray(o.float().numpy()) for o in outputs)
+
+    return run
 
 
 def bench_inference(nets: dict[str, CDNA], backends: list[str], threads: list[int], ms: list[int], rounds: int,
-                    repeats: int) -> list[dict]:
+                    repeats: int, bf16: bool = False) -> list[dict]:
     preds: dict[tuple[str, str], VideoPredictor] = {}
     for width, net in nets.items():
         for backend in backends:
@@ -96,6 +122,9 @@ def bench_inference(nets: dict[str, CDNA], backends: list[str], threads: list[in
                 raise SystemExit(f"backend {backend} failed to build (see the warning above)")
             print(f"  {backend:>8} {width}: {'built in %.0f s' % built if built else 'ready'}", flush=True)
             preds[(width, backend)] = pred
+    probes = {width: bfloat16_probe(net) for width, net in nets.items()} if bf16 else {}
+    if bf16:
+        backends = [*backends, BF16_PROBE]
     rows = []
     for n in threads:
         torch.set_num_threads(n)
@@ -103,13 +132,22 @@ def bench_inference(nets: dict[str, CDNA], backends: list[str], threads: list[in
             for m in ms:
                 cfg = preds[(width, "eager")].config
                 images, states, actions = planning_inputs(cfg, m)
+                if bf16 and n == threads[0]:
+                    exact = preds[(width, "eager")].predict_flows(images, states, actions)
+                    approx = probes[width](images, states, actions)
+                    errors = ", ".join(f"{name} {float(np.max(np.abs(a - getattr(exact, name)))):.2g}"
+                                       for name, a in zip(output_names(nets[width]), approx))
+                    print(f"  {BF16_PROBE} width={width} M={m}: largest difference from eager: {errors}", flush=True)
+                calls = {b: (lambda p=preds[(width, b)]: p.predict_flows(images, states, actions)) for b in backends
+                         if b != BF16_PROBE}
+                if bf16:
+                    calls[BF16_PROBE] = lambda f=probes[width]: f(images, states, actions)
                 per_round: dict[str, list[float]] = {b: [] for b in backends}
                 cpu_round: dict[str, list[float]] = {b: [] for b in backends}
                 ratios: dict[str, list[float]] = {b: [] for b in backends}
                 cpu_ratios: dict[str, list[float]] = {b: [] for b in backends}
                 for _ in range(rounds):
-                    now = {b: median_call_times(lambda p=preds[(width, b)]: p.predict_flows(images, states, actions),
-                                                repeats) for b in backends}
+                    now = {b: median_call_times(calls[b], repeats) for b in backends}
                     for b in backends:
                         per_round[b].append(1e3 * now[b][0])
                         cpu_round[b].append(1e3 * now[b][1])
@@ -206,6 +244,8 @@ def main() -> None:
     parser.add_argument("--train-widths", default="¼,½", help="which of the two models to time training for")
     parser.add_argument("--skip-training", action="store_true")
     parser.add_argument("--skip-inference", action="store_true", help="training only (its compiles take minutes each)")
+    parser.add_argument("--bf16", action="store_true",
+                        help=f"also time {BF16_PROBE}: the eager rollout under bfloat16 autocast (a probe, not a backend)")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     threads = [int(t) for t in args.threads.split(",")]
@@ -218,7 +258,7 @@ def main() -> None:
     inference, naive, startup = [], {}, {}
     if not args.skip_inference:
         print("inference (predict_flows, H=3):", flush=True)
-        inference = bench_inference(nets, backends, threads, ms, args.rounds, args.repeats)
+        inference = bench_inference(nets, backends, threads, ms, args.rounds, args.repeats, args.bf16)
         torch.set_num_threads(threads[-1])
         naive = bench_naive(next(iter(nets.values())), args.rounds, args.repeats)
         print(f"shared context vs naive batch (eager, M=20, {threads[-1]} threads): {fmt_range(naive['shared_ms'])} vs "
@@ -240,7 +280,7 @@ def main() -> None:
         for r in inference:
             if r["M"] != 20:
                 continue
-            if r["threads"] == max(threads):
+            if r["threads"] == max(threads) and r["backend"] != BF16_PROBE:  # the targets are of exact backends
                 best[(r["width"], r["backend"])] = statistics.median(r["ms"])
             if r["width"] == shipped and r["backend"] != "eager":
                 cpu = f", CPU time {fmt_range(r['cpu_speedup_vs_eager'], 2)}×" if r["threads"] == 1 else ""
