@@ -39,6 +39,13 @@ no held-out twin: report on ``track``): drawn like ``track``'s hide and sweep ta
 target is pale — two in three within a few per cent of the near-white rod's colour, the others
 a pale tint — with a distractor of its own colour beside the push, so that the rod passing over the
 point looks like the face and a same-coloured face lies next to it.
+``track_arrive_tune`` — 24 tasks for choosing tracker settings against the rod *arriving* over
+the point (tune only: report on ``track``): hide and sweep pushes alternately, drawn like
+``track``'s from a fourth seed (17017) but with the push direction spread wider (hide within
+±60° of straight away from the camera, sweep within ±40° of sideways), goals 4–8 px away (the
+servo's pushes, which go the whole way in a few steps, then arrive at different speeds), every
+shape and every colour class (bright, dark, grey, low contrast and pale), every camera, and the
+usual distractors; a ground-truth servo push checks that the rod hides the point at least once.
 """
 from __future__ import annotations
 
@@ -60,7 +67,7 @@ SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017, "mixed": 9017, "mi
                # The tracking suites' seeds were taken before the mixed ones; their generator differs.
                "track": 9017, "track_tune": 11017,
                # Seeds neither tracking suite nor the third check draw (13017) used.
-               "track_occlude_tune": 15017}
+               "track_occlude_tune": 15017, "track_arrive_tune": 17017}
 # Suites built by _push_task (the others by _rotate_task or, the tracking suites, their own),
 # and those of them with mixed objects.
 PUSH_SUITES = ("default", "tune", "mixed", "mixed_tune")
@@ -71,9 +78,15 @@ MIXED_DISTRACTORS = (1, 2)
 # Distractor gaps (m) beyond the target's footprint circle and between objects: close enough
 # to be clutter in a 0.36 m bin (the default suites' 0.06 + 0.04 seldom leaves room).
 MIXED_CLEARANCE = (0.02, 0.015)
-TRACK_SUITES = ("track", "track_tune", "track_occlude_tune")
+TRACK_SUITES = ("track", "track_tune", "track_occlude_tune", "track_arrive_tune")
 TRACK_TASKS = 24
 OCCLUDE_TASKS = 24
+# track_arrive_tune: task i is hide or sweep (i % 2), shape TRACK_SHAPES[(i // 2) % 4], colour
+# class ARRIVE_COLOURS[(i // 2) % 5]; its push directions and goal distances spread wider.
+ARRIVE_COLOURS = ("bright", "dark", "grey", "low_contrast", "pale")
+ARRIVE_HIDE_SPREAD = 60.0  # degrees either side of straight away from the camera (track: 35)
+ARRIVE_SWEEP_SPREAD = 40.0  # degrees either side of sideways (track: 20)
+ARRIVE_GOAL_PX = (4.0, 8.0)  # goal distance at 64x64 (track: 4-6)
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 
 
@@ -472,9 +485,11 @@ def _servo_hides(env: Any, task: dict[str, Any]) -> tuple[int, bool]:
     return count, not last
 
 
-def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = False) -> dict[str, Any]:
+def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = False,
+                arrive: bool = False) -> dict[str, Any]:
     """Task ``index`` of a tracking suite (see the module docstring); with ``occlude``, of
-    ``track_occlude_tune`` (hide or sweep, a pale target, a same-coloured distractor beside)."""
+    ``track_occlude_tune`` (hide or sweep, a pale target, a same-coloured distractor beside);
+    with ``arrive``, of ``track_arrive_tune`` (hide or sweep, pushes spread wider)."""
     from vfmpc.sim import objects as lib
     from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
 
@@ -482,9 +497,13 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
     colour_class = TRACK_COLOURS[(index // 4) % len(TRACK_COLOURS)]
     if occlude:
         kind, colour_class = ("hide", "sweep")[index % 2], "pale"
+    if arrive:
+        kind, colour_class = ("hide", "sweep")[index % 2], ARRIVE_COLOURS[(index // 2) % len(ARRIVE_COLOURS)]
+    hide_spread, sweep_spread = (ARRIVE_HIDE_SPREAD, ARRIVE_SWEEP_SPREAD) if arrive else (35.0, 20.0)
+    goal_px = ARRIVE_GOAL_PX if arrive else (4.0, 6.0)
     while True:
-        # (occluding tasks alternate hide and sweep: each kind meets every shape)
-        shape = TRACK_SHAPES[(index // 2 if occlude else index) % len(TRACK_SHAPES)]
+        # (occluding and arriving tasks alternate hide and sweep: each kind meets every shape)
+        shape = TRACK_SHAPES[(index // 2 if occlude or arrive else index) % len(TRACK_SHAPES)]
         if kind == "rotate":
             shape = "box" if rng.random() < 0.5 else "T"
         size = _size(rng, shape, elongated=kind == "rotate")
@@ -515,9 +534,10 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
             direction = rot @ np.array([0.0, 1.0 if turn > 0 else -1.0])
         else:
             if kind == "hide":  # away from the camera (+y), the rod between it and the object
-                goal_angle = math.pi / 2 + math.radians(rng.uniform(-35.0, 35.0))
+                goal_angle = math.pi / 2 + math.radians(rng.uniform(-hide_spread, hide_spread))
             elif kind == "sweep":  # sideways, the rod passing in front of the object
-                goal_angle = (0.0 if rng.random() < 0.5 else math.pi) + math.radians(rng.uniform(-20.0, 20.0))
+                goal_angle = (0.0 if rng.random() < 0.5 else math.pi) + math.radians(rng.uniform(-sweep_spread,
+                                                                                                  sweep_spread))
             else:
                 goal_angle = float(rng.uniform(-math.pi, math.pi))
             direction = np.array([math.cos(goal_angle), math.sin(goal_angle)])
@@ -557,7 +577,7 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
             name = f"track{index:02d}_rotate_{'ccw' if turn > 0 else 'cw'}"
         else:
             point = env.body_point(0, designated[0]["local"])
-            _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(4.0, 6.0)))
+            _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(*goal_px)))
             goals = [{"offset_px": [round(float(v), 3) for v in offset]}]
             pixels = [starts[0] + offset]
             name = f"track{index:02d}_{kind}"
@@ -590,6 +610,9 @@ DESCRIPTIONS = {
     "hiding the point (hide, sweep); two-point turns (rotate); generated by python -m vfmpc.eval.make_suites",
     "track_tune": "24 tracking tasks drawn like 'track' from another seed, for choosing tracker "
     "settings (report on 'track'); generated by python -m vfmpc.eval.make_suites",
+    "track_arrive_tune": "24 tracking tasks for choosing tracker settings against the pusher rod arriving "
+    "over the point (report on 'track'): hide and sweep pushes in directions spread wider than 'track', "
+    "goals 4-8 px away, every shape, colour class and camera; generated by python -m vfmpc.eval.make_suites",
     "track_occlude_tune": "24 tracking tasks for choosing tracker settings against the pusher rod "
     "(report on 'track'): hide and sweep pushes of pale targets (the near-white rod's colours) with "
     "a same-coloured distractor beside; generated by python -m vfmpc.eval.make_suites",
@@ -607,7 +630,8 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
         if name in PUSH_SUITES:
             tasks = [_push_task(env, rng, i, mixed=name in MIXED_SUITES) for i in range(count)]
         elif name in TRACK_SUITES:
-            tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune") for i in range(count)]
+            tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune",
+                                 arrive=name == "track_arrive_tune") for i in range(count)]
         else:
             tasks = [_rotate_task(env, rng, i) for i in range(count)]
     finally:
