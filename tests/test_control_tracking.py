@@ -121,19 +121,20 @@ def test_the_point_is_recovered_after_a_band_hides_it():
     assert errors[-4:].max() < 0.15, errors
 
 
-def _shaded_rod(frame: np.ndarray, x: float, half_width: float = 10.0, bottom: float = 200.0) -> np.ndarray:
+def _shaded_rod(frame: np.ndarray, x: float, half_width: float = 10.0, bottom: float = 200.0,
+                slope: float = 0.0) -> np.ndarray:
     """The pusher rod as the camera sees it: an upright cylinder of the rod's colour
-    (``ROD_RGB``), shaded across its width (30-65 % lit), from the top of the image."""
+    (``ROD_RGB``), shaded across its width (30-65 % lit), from the top of the image down to
+    row ``bottom``, where its axis is at column ``x`` (leaning by ``slope`` columns a row)."""
     from vfmpc.control.tracking import ROD_RGB
 
     out = frame.copy()
-    cols = np.arange(SIZE)
-    across = (cols - x) / half_width
-    inside = np.abs(across) <= 1.0
+    rows, cols = np.mgrid[0:SIZE, 0:SIZE]
+    across = (cols - (x + slope * (rows - bottom))) / half_width
+    inside = (np.abs(across) <= 1.0) & (rows < bottom)
     light = 0.3 + 0.35 * np.sqrt(np.clip(1.0 - across**2, 0.0, 1.0))
-    band = np.round(255.0 * light[:, None] * np.asarray(ROD_RGB)[None]).astype(np.uint8)  # [SIZE, 3]
-    rows = slice(0, int(bottom))
-    out[rows, inside] = band[inside][None]
+    shaded = np.round(255.0 * light[..., None] * np.asarray(ROD_RGB)).astype(np.uint8)
+    out[inside] = shaded[inside]
     return out
 
 
@@ -160,6 +161,30 @@ def test_a_pale_rod_standing_over_a_pale_box_beside_a_pale_distractor_is_no_face
     errors = _run(frames, truth)
     assert errors.max() <= 2.0, errors
     assert errors[-3:].max() < 0.3, errors
+
+
+@pytest.mark.parametrize("side,slope", [(1, 0.3), (-1, 0.0), (1, 0.0), (-1, 0.3)])
+def test_the_rod_arriving_over_the_face_does_not_pull_the_estimate_off(side, slope):
+    """The rod comes in from one side (upright or leaning) over the end of a near-white box
+    that carries the point, covers it and pushes it on, turning it 8 degrees a step, then
+    leaves: every step stays within 2 px. (Scoring candidates with hidden pixels at 1/2 let
+    a candidate gain by sliding the template's ring off the rod onto the table: up to
+    2.9 px here.)"""
+    pale = (200, 200, 196)  # the rod's colour (ROD_RGB) where it is 85 % lit
+    centre0 = np.array([128.0, 128.0])
+    point = centre0 + np.array([-side * 16.0, -7.0])  # near the end the rod arrives at
+    frames, truth = [], []
+    for t in range(12):
+        pushed = min(max(t - 2, 0), 6)  # steps the rod has pushed for
+        centre = centre0 + pushed * np.array([side * 5.0, 2.0])
+        angle = side * np.radians(8.0 * pushed)
+        truth.append(_moved(point, centre0, centre, angle))
+        # 40 px short of the point at first, 2 px past it from t = 3 to 8, then back again
+        off = -2.0 + 14.0 * (max(0, 3 - t) + max(0, t - 8))
+        frames.append(_shaded_rod(_scene(centre, angle, colour=pale), truth[-1][0] - side * off, half_width=12.0,
+                                  slope=slope))
+    errors = _run(frames, truth)
+    assert errors.max() <= 2.0, errors
 
 
 def test_the_rod_mask_takes_the_shaded_rod_and_no_face():

@@ -135,6 +135,11 @@ _START_TURNS = (-20.0, 20.0)  # and the prediction, for more registration starts
 _MIN_VISIBLE = 0.15  # least share of the template a registration must see
 _FREE_JUMP = 1.5  # task px a candidate may lie from the prediction and the last estimate at no cost
 _HOLD_DISCOUNT = 0.1  # how much worse than the unmoved template a far move may agree
+# What a hidden template pixel counts for in a candidate's agreement: about what a right fit's
+# seen pixels agree, so hiding a part of the face under the rod neither costs a right fit
+# nor pays a wrong one much.
+_HIDDEN_AGREEMENT = 0.95
+_JUMP_OUTLINE = 0.5  # least agreement of the seen ring round the face for a candidate beyond the free jump
 _REFINE_GAIN = 0.002  # agreement an affine refinement must add to replace the rigid fit
 _REFINE_MOVE = 0.5  # task px it may move a point at most
 _LEARN_TURN = 8.0  # degrees a face must have turned before its foreshortening is read off
@@ -532,7 +537,12 @@ class FlowTracker:
                 continue
             jump = min(np.abs(_apply(refined - guess, anchors)).max() for guess in (predicted, face.warp)) / self.scale
             jump = max(jump - _FREE_JUMP, 0.0)
-            score = self._agreement(face, channel, known, refined, lo) - self.jump_cost * jump**2
+            agreement, outline = self._agreement(face, channel, known, refined, lo, outline=True)
+            if jump > 0 and outline < _JUMP_OUTLINE:
+                # A jump must show the face's outline: a ring that mostly has the face's
+                # colour is a larger region of it (a same-coloured object) the face slid into.
+                continue
+            score = agreement - self.jump_cost * jump**2
             if score > best_score:
                 best, best_score = refined, score
         if best is not None and self.refine and not face.round:
@@ -566,18 +576,29 @@ class FlowTracker:
         return rigid
 
     def _agreement(self, face: _Face, channel: np.ndarray, known: np.ndarray, warp: np.ndarray,
-                   lo: np.ndarray) -> float:
+                   lo: np.ndarray, outline: bool = False) -> Any:
         """How well the region matches the template under ``warp``: the mean over the
-        template's support of 1 - |difference| / ``occlusion`` (at least 0), where an
-        occluder counts 1/2 — the same yardstick for every candidate."""
+        template's support of 1 - |difference| / ``occlusion`` (at least 0), where a pixel
+        under an occluder counts ``_HIDDEN_AGREEMENT`` — the same yardstick for every
+        candidate. With ``outline``, (that, the mean over the seen ring round the face).
+
+        Hidden pixels count about what a right fit's seen ones agree: at 1/2, a candidate
+        gained by sliding the template's ring off the rod onto plain table (which agrees
+        better than 1/2) — a jump away from the rod just as it arrives over the face; at
+        the candidate's own mean (not counted), one gained by hiding its misfit under it."""
         local = self._local(face, warp, lo)
         h, w = face.template.shape
         seen = cv2.warpAffine(channel, local, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
         visible = cv2.warpAffine(known.astype(np.uint8), local, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=1) > 0
-        agree = np.where(visible, np.clip(1.0 - np.abs(seen - face.template) / self.occlusion, 0.0, 1.0), 0.5)
-        return float(agree[face.support > 0].mean())
+        support = face.support > 0
+        agree = np.clip(1.0 - np.abs(seen - face.template) / self.occlusion, 0.0, 1.0)
+        score = float(np.where(visible, agree, _HIDDEN_AGREEMENT)[support].mean())
+        if not outline:
+            return score
+        ring = visible & support & (face.template <= 0.5)
+        return score, float(agree[ring].mean()) if ring.any() else 1.0
 
     def _turned(self, face: _Face, warp: np.ndarray, degrees: float) -> np.ndarray:
         """``warp`` followed by a turn of the face by ``degrees`` about its centre (in its
