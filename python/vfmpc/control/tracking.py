@@ -25,9 +25,12 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    pusher rod is known by its colour (``rod_rgb``): pixels of the rod's colour at their
    lightness, shaded as an upright cylinder is, in regions reaching the image's border, hide
    what is under them even when the face has the rod's colour. The candidate that agrees
-   best with the template, less a cost for a jump beyond ``_FREE_JUMP`` px, wins; holding
-   still competes at a discount, and the track holds while nothing converges (the point
-   hidden) and registers again once the face is seen.
+   best with the template, less a cost for a jump beyond ``_FREE_JUMP`` px, wins; a hidden
+   pixel counts about what a right fit's seen ones agree (``_HIDDEN_AGREEMENT``), so moving
+   the template off the arriving rod earns nothing, and a candidate beyond the free jump
+   must show the face's outline (``_JUMP_OUTLINE``). Holding still competes at a discount,
+   and the track holds while nothing converges (the point hidden) and registers again once
+   the face is seen.
 3. **Round faces** (a cylinder's top) only translate: a uniformly coloured cylinder's turning
    cannot be seen, so a point off its centre is lost by as much as the cylinder turns.
 4. **Foreshortening.** The camera looks obliquely at the table, so a turn of an object is no
