@@ -252,7 +252,7 @@ def test_the_occluding_suite_holds_pale_targets_beside_their_twins_under_the_rod
     assert sum(near) >= 12
 
 
-def test_the_arriving_suite_brings_the_rod_over_every_kind_of_face():
+def test_the_track_arrive_suite_brings_the_rod_over_every_kind_of_face():
     """``track_arrive_tune``: hide and sweep pushes only, every shape, every camera, every
     colour class (bright, dark, grey, near the table's or the walls' colour, pale), push
     directions spread wider than ``track``'s, goals up to 8 px away; no scene of ``track``."""
