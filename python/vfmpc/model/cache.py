@@ -22,6 +22,8 @@ from typing import Any, Callable
 
 import torch
 
+from vfmpc.files import write_text_atomic
+
 CACHE_ENV = "VFMPC_CACHE"
 
 
@@ -99,11 +101,8 @@ def remove_abandoned_builds(folder: Path) -> None:
 
 
 def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def stamp_path(path: Path) -> Path:
@@ -114,10 +113,7 @@ def mark_verified(path: Path) -> None:
     """Record that the artefact at `path`, as its bytes are now, reproduced eager. The stamp
     names the artefact too, so a stamp copied along with an artefact to another key does not
     vouch for it there."""
-    stamp = stamp_path(path)
-    tmp = stamp.with_name(f".{stamp.name}.{os.getpid()}.tmp")
-    tmp.write_text(f"{path.name} {file_digest(path)}\n")
-    os.replace(tmp, stamp)
+    write_text_atomic(stamp_path(path), f"{path.name} {file_digest(path)}\n")
 
 
 def is_verified(path: Path) -> bool:
