@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from vfmpc.control.tracking import ROD_RGB as TRACKER_ROD_RGB
 from vfmpc.eval.tasks import TASKS_DIR, parse_tasks
 from vfmpc.files import write_json_atomic
 
@@ -327,7 +328,7 @@ TRACK_COLOURS = ("bright", "dark", "grey", "low_contrast")
 # a low-contrast object is close to.
 TABLE_RGB = np.array([0.42, 0.42, 0.44])
 WALL_RGB = np.array([0.62, 0.6, 0.56])
-ROD_RGB = np.array([0.93, 0.93, 0.9])  # the pusher rod's
+ROD_RGB = np.array(TRACKER_ROD_RGB)  # the pusher rod's, as the tracker knows it
 _CHECK_SIZE = 256  # segmentation resolution of the visibility checks
 
 
