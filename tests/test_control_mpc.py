@@ -71,6 +71,24 @@ class ShiftPredictor:
         return Prediction(kernels, masks, images, states)
 
 
+@dataclass
+class DensePrediction:
+    flows: np.ndarray
+    images: np.ndarray
+    states: np.ndarray
+
+
+class DenseShiftPredictor(ShiftPredictor):
+    """ShiftPredictor's flow as a DNA model predicts it: the same shift kernel at every pixel,
+    ``flows [M, H, h, w, k, k]``, and no kernels or masks."""
+
+    def predict_flows(self, context_images, context_states, actions) -> DensePrediction:
+        cdna = super().predict_flows(context_images, context_states, actions)
+        m, h = actions.shape[:2]
+        flows = np.broadcast_to(cdna.kernels[:, :, 0, None, None], (m, h, SIZE, SIZE, KERNEL, KERNEL))
+        return DensePrediction(np.ascontiguousarray(flows), cdna.images, cdna.states)
+
+
 class WorldTracker:
     """Reports the synthetic world's true pixel (the world is the tracker's ground truth)."""
 
@@ -165,6 +183,27 @@ def test_closed_loop_reaches_the_goal_and_replans_with_the_paper_schedule(cost):
     for key in ("model_s", "scoring_s", "cem_s", "flow_s", "total_s"):
         assert replan[key] >= 0.0
     assert replan["total_s"] >= replan["model_s"] + replan["scoring_s"]
+
+
+@pytest.mark.parametrize("cost", ["logprob", "distance"])
+def test_a_dna_model_plans_as_the_same_flow_given_as_cdna(cost):
+    """A DNA prediction (per-pixel kernels, scored by score_dense) of the flow ShiftPredictor
+    gives as CDNA kernels and masks must lead to the same plans, step by step."""
+    start, goal = np.array([[12.0, 20.0]]), np.array([[16.0, 17.0]])
+    runs = []
+    for predictor in (ShiftPredictor(), DenseShiftPredictor()):
+        world = ShiftWorld(start[0])
+        mpc = VisualMPC(predictor, VisualMPCOptions(cost=cost), CEMSchedule(action_limit=1.0), seed=5)
+        obs = world.observe()
+        mpc.reset(None, obs, start, goal, WorldTracker(world))
+        for _ in range(3):
+            obs = world.step(mpc.act(None, obs))
+        runs.append(mpc.plans)
+    for cdna_plan, dna_plan in zip(*runs):
+        np.testing.assert_allclose(dna_plan.actions, cdna_plan.actions, atol=1e-6)
+        assert dna_plan.score == pytest.approx(cdna_plan.score, rel=1e-5, abs=1e-6)
+        np.testing.assert_allclose(dna_plan.probability, cdna_plan.probability, atol=1e-5)
+    assert np.linalg.norm(world.pixel - goal[0]) < 1.0
 
 
 def test_settings_are_overridable_and_validated():

@@ -11,7 +11,7 @@ import pytest
 from vfmpc.eval.motion import MotionWindow, record_rollouts, score_motion, transform_motions
 from vfmpc.eval.tasks import TaskSuite, load_tasks
 
-from test_control_mpc import GAIN, SIZE, ShiftPredictor, shift_kernel
+from test_control_mpc import GAIN, SIZE, DenseShiftPredictor, ShiftPredictor, shift_kernel
 
 
 class FrozenPredictor(ShiftPredictor):
@@ -48,6 +48,24 @@ def test_scores_of_a_known_flow():
     assert moving["lateral"] == pytest.approx(0.0, abs=1e-4)
     assert moving["stay"] == pytest.approx(moving["true_motion"])
     assert every["error"] == pytest.approx((0 + GAIN * H + 0.2) / 3, abs=1e-4)
+
+
+def test_a_dna_model_scores_as_the_same_flow_given_as_cdna():
+    """Motion and ranking scores push the pixels through score_dense/propagate_dense for a DNA
+    model; the same flow as CDNA kernels must score alike. A DNA model has no shared
+    transforms, so its first-step diagnosis is empty."""
+    from vfmpc.eval.motion import score_ranking
+
+    cdna, dna = score_motion(ShiftPredictor(), WINDOWS), score_motion(DenseShiftPredictor(), WINDOWS)
+    for part in ("moving", "all"):
+        for key in ("error", "motion_ratio", "lateral"):
+            assert dna[part][key] == pytest.approx(cdna[part][key], abs=1e-5)
+    assert cdna["first_step"]["points"] > 0 and dna["first_step"] == {"points": 0}
+    step = GAIN * 0.5 * H
+    w = graded_window([12.0, 12.0], [12.0 + step, 12.0 - step])
+    for cost in ("logprob", "distance"):
+        a, b = score_ranking(ShiftPredictor(), [w], cost=cost), score_ranking(DenseShiftPredictor(), [w], cost=cost)
+        assert b["regret"] == pytest.approx(a["regret"], abs=1e-9) and b["spearman"] == pytest.approx(a["spearman"])
 
 
 def test_first_step_diagnosis_separates_wrong_masks_from_wrong_kernels():

@@ -16,13 +16,15 @@ import os
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any, Sequence
 
 import numpy as np
 
 from vfmpc.control.controller import CEMController, CEMSchedule, PlanRecord, BestSample
 
-__all__ = ["VisualMPC", "VisualMPCOptions", "neighbourhood_points", "DEFAULT_NEIGHBOURHOOD", "COSTS"]
+__all__ = ["VisualMPC", "VisualMPCOptions", "neighbourhood_points", "score_prediction", "propagate_prediction",
+           "DEFAULT_NEIGHBOURHOOD", "COSTS"]
 
 DEFAULT_NEIGHBOURHOOD = 2.0  # px; chosen on the tune suite (see VisualMPCOptions)
 
@@ -43,6 +45,34 @@ def neighbourhood_points(pixels: np.ndarray, goals: np.ndarray, radius: float, i
     return points, shifted, np.repeat(np.asarray(base, np.float64) / n, n)
 
 COSTS = ("logprob", "distance")
+
+
+def _is_dense(prediction: Any) -> bool:
+    return getattr(prediction, "kernels", None) is None and getattr(prediction, "flows", None) is not None
+
+
+def score_prediction(prediction: Any, pixels: Any, goals: Any, **options: Any) -> np.ndarray:
+    """Scores ``[M]`` of ``pixels`` reaching ``goals`` through a ``predict_flows`` result:
+    ``score_cdna`` on its ``kernels`` and ``masks`` (CDNA), ``score_dense`` on its ``flows``
+    (DNA). ``options`` are theirs (``cost``, ``eps``, ``goal_sigma``, ``pixel_weights``,
+    ``step_weights``)."""
+    from vfmpc import score_cdna, score_dense
+
+    if _is_dense(prediction):
+        return np.asarray(score_dense(np.ascontiguousarray(prediction.flows), pixels, goals, **options))
+    return np.asarray(score_cdna(np.ascontiguousarray(prediction.kernels), np.ascontiguousarray(prediction.masks),
+                                 pixels, goals, **options))
+
+
+def propagate_prediction(prediction: Any, pixels: Any) -> np.ndarray:
+    """The distributions of ``pixels`` after a ``predict_flows`` result's last step, float32
+    ``[M, P, h, w]`` (``propagate_cdna`` or ``propagate_dense``, as ``score_prediction``)."""
+    from vfmpc import propagate_cdna, propagate_dense
+
+    if _is_dense(prediction):
+        return np.asarray(propagate_dense(np.ascontiguousarray(prediction.flows), pixels))
+    return np.asarray(propagate_cdna(np.ascontiguousarray(prediction.kernels),
+                                     np.ascontiguousarray(prediction.masks), pixels))
 
 
 @dataclass(frozen=True)
@@ -209,8 +239,6 @@ class VisualMPC(CEMController):
         self.pixels = np.clip(np.asarray(pixels, np.float64), 0.0, self.image_size - 1.0)
 
     def _score(self, actions: np.ndarray, iteration: int) -> tuple[np.ndarray, dict[str, Any]]:
-        from vfmpc import score_cdna
-
         tic = time.perf_counter()
         pred = self.predictor.predict_flows(self._context_images, self._context_states, actions)
         self._timing["model_s"] += time.perf_counter() - tic
@@ -222,9 +250,8 @@ class VisualMPC(CEMController):
             self._timing["flow_s"] += self.tracker.last_update_s
         tic = time.perf_counter()
         pixels, goals, pixel_weights = self._scored_points()
-        scores = score_cdna(
-            pred.kernels,
-            pred.masks,
+        scores = score_prediction(
+            pred,
             pixels,
             goals,
             cost=self.cost,
@@ -236,7 +263,8 @@ class VisualMPC(CEMController):
         self._timing["scoring_s"] += time.perf_counter() - tic
         extra: dict[str, Any] = {}
         if self.record:
-            extra = {"images": pred.images, "kernels": pred.kernels, "masks": pred.masks}
+            extra = {name: getattr(pred, name, None) for name in ("images", "kernels", "masks", "flows")}
+            extra = {name: value for name, value in extra.items() if value is not None}
         return scores, extra
 
     def _scored_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -246,13 +274,7 @@ class VisualMPC(CEMController):
     def _record(self, best: BestSample) -> PlanRecord:
         record = PlanRecord(self.t, best.actions, best.score, self.pixels.copy())
         if self.record and best.extra:
-            from vfmpc import propagate_cdna
-
             record.predicted_images = np.asarray(best.extra["images"], np.float32).copy()
-            maps = propagate_cdna(
-                np.ascontiguousarray(best.extra["kernels"][None]),
-                np.ascontiguousarray(best.extra["masks"][None]),
-                self.pixels,
-            )
-            record.probability = np.asarray(maps[0], np.float32)
+            best_flow = SimpleNamespace(**{name: value[None] for name, value in best.extra.items() if name != "images"})
+            record.probability = np.asarray(propagate_prediction(best_flow, self.pixels)[0], np.float32)
         return record

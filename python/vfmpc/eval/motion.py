@@ -6,7 +6,7 @@ PSNR rewards getting the background and the pusher right; a pushed object is a f
 baseline with the simulator's own pixel track, so every model is measured on the same
 frames and actions), and at every step the model is given the last two frames and the next
 ``horizon`` executed actions. The designated pixels' one-hot distributions are pushed through
-the predicted flow (``propagate_cdna``), and their expected positions are compared with the
+the predicted flow (``propagate_cdna``, or ``propagate_dense`` for a DNA model), and their expected positions are compared with the
 simulator's projection ``horizon`` steps later:
 
 - ``error``: mean end-point error (px) of the expected position; ``stay`` is the same for a
@@ -27,7 +27,7 @@ With ``action_grid = n`` (``vfmpc model-eval --rank-actions n``) every window al
 outcome the planner has to choose among: ``n × n`` tied action sequences spread over the
 planner's default action box, each rolled out in a clone of the simulator at that step, with
 the designated pixels' true end positions. :func:`score_ranking` then scores those sequences
-the way ``VisualMPC`` does (``score_cdna`` with its cost and pixel neighbourhood) and asks how
+the way ``VisualMPC`` does (``score_cdna``/``score_dense`` with its cost and pixel neighbourhood) and asks how
 good the model's choice is, over the *decisive* windows (where the choices' true final goal
 distances span at least ``min_spread`` px):
 
@@ -162,27 +162,23 @@ def _task_windows(env: Any, task: Any, size: int, horizon: int, steps: int | Non
     return windows
 
 
-def _cdna_flows(predictor: Any, images: np.ndarray, states: np.ndarray, sequences: np.ndarray,
-                start: np.ndarray) -> tuple[Any, np.ndarray]:
-    """The model's CDNA prediction for ``sequences`` [M, H, A] from one context, and the
-    designated pixels clipped to the image as VisualMPC clips them (a point the simulator
-    projects just off the image is scored at its edge)."""
+def _flows(predictor: Any, images: np.ndarray, states: np.ndarray, sequences: np.ndarray,
+           start: np.ndarray) -> tuple[Any, np.ndarray]:
+    """The model's flow prediction (CDNA or DNA) for ``sequences`` [M, H, A] from one context,
+    and the designated pixels clipped to the image as VisualMPC clips them (a point the
+    simulator projects just off the image is scored at its edge)."""
     pred = predictor.predict_flows(images, states, sequences)
-    if getattr(pred, "kernels", None) is None:
-        raise ValueError("checkpoint: pixel-motion scores push pixels through CDNA kernels; "
-                         "this model predicts no kernels (a DNA model?)")
-    size = pred.masks.shape[-1]
+    size = np.asarray(pred.images).shape[2]
     return pred, np.clip(np.asarray(start, np.float64), 0.0, size - 1.0)
 
 
 def _predicted_maps(predictor: Any, window: MotionWindow) -> tuple[np.ndarray, Any]:
     """The designated pixels' distributions after the window's actions, [P, h, w], and the
     model's prediction they came from."""
-    from vfmpc import propagate_cdna
+    from vfmpc.control.mpc import propagate_prediction
 
-    pred, start = _cdna_flows(predictor, window.images, window.states, window.actions[None], window.start)
-    maps = np.asarray(propagate_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks), start))[0]
-    return maps, pred
+    pred, start = _flows(predictor, window.images, window.states, window.actions[None], window.start)
+    return propagate_prediction(pred, start)[0], pred
 
 
 def _expected(maps: np.ndarray) -> np.ndarray:
@@ -207,8 +203,8 @@ def transform_motions(kernels: np.ndarray) -> np.ndarray:
 def _first_step_rows(pred: Any, window: MotionWindow, min_motion: float) -> list[tuple[float, float, float]]:
     """(true first-step motion, still share, best transform's motion along it) per designated
     pixel that truly moved at least ``min_motion`` px in the window's first step."""
-    if window.first is None:
-        return []
+    if window.first is None or getattr(pred, "kernels", None) is None:
+        return []  # a DNA model has no shared transforms to split into still and moving
     kernels, masks = pred.kernels[0, 0], pred.masks[0, 0]  # [C, k, k], [C + 1, h, w]
     moves = transform_motions(kernels)
     still = np.linalg.norm(moves, axis=1) < STILL_PX
@@ -288,8 +284,7 @@ def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "
     the module docstring. Windows need ``record_rollouts(..., action_grid=n)``."""
     from tqdm import tqdm
 
-    from vfmpc import score_cdna
-    from vfmpc.control.mpc import DEFAULT_NEIGHBOURHOOD, neighbourhood_points
+    from vfmpc.control.mpc import DEFAULT_NEIGHBOURHOOD, neighbourhood_points, score_prediction
 
     if neighbourhood is None:
         neighbourhood = DEFAULT_NEIGHBOURHOOD
@@ -302,10 +297,9 @@ def score_ranking(predictor: Any, windows: Sequence[MotionWindow], cost: str = "
         true = np.linalg.norm(w.choice_ends - w.goals[None], axis=2).mean(axis=1)  # [G]
         if true.max() - true.min() < min_spread:
             continue
-        pred, start = _cdna_flows(predictor, w.images, w.states, w.choices, w.start)
-        points, goals, weights = neighbourhood_points(start, w.goals, neighbourhood, pred.masks.shape[-1])
-        scores = np.asarray(score_cdna(np.ascontiguousarray(pred.kernels), np.ascontiguousarray(pred.masks),
-                                       points, goals, cost=cost, goal_sigma=goal_sigma, pixel_weights=weights))
+        pred, start = _flows(predictor, w.images, w.states, w.choices, w.start)
+        points, goals, weights = neighbourhood_points(start, w.goals, neighbourhood, np.asarray(pred.images).shape[2])
+        scores = score_prediction(pred, points, goals, cost=cost, goal_sigma=goal_sigma, pixel_weights=weights)
         finite = np.isfinite(scores)
         if not finite.any():
             nonfinite += 1
