@@ -109,6 +109,24 @@ def test_apply_cdna_shifts_with_an_offset_kernel():
     assert out[0, 0, 3, 3] == 1.0 and out.sum() == 1.0
 
 
+def test_apply_dna_matches_unfolded_patches_with_gradients():
+    """The shifted in-place sum against the textbook unfold form, values and gradients, for a
+    batch of several samples at the model's kernel size."""
+    gen = torch.Generator().manual_seed(7)
+    image = torch.rand(3, 3, 9, 8, generator=gen, dtype=torch.float64, requires_grad=True)
+    flows = torch.rand(3, 9, 8, 5, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    b, ch, h, w = image.shape
+    patches = torch.nn.functional.unfold(image, 5, padding=2).view(b, ch, 25, h, w)
+    expected = (patches * flows.reshape(b, h, w, 25).permute(0, 3, 1, 2).unsqueeze(1)).sum(dim=2)
+    got = apply_dna(image, flows)
+    torch.testing.assert_close(got, expected, atol=1e-12, rtol=1e-12)
+    upstream = torch.rand(got.shape, generator=gen, dtype=torch.float64)
+    grads_got = torch.autograd.grad(got, (image, flows), upstream)
+    grads_expected = torch.autograd.grad(expected, (image, flows), upstream)
+    for g, e in zip(grads_got, grads_expected):
+        torch.testing.assert_close(g, e, atol=1e-12, rtol=1e-12)
+
+
 def test_apply_dna_matches_loop_reference():
     rng = np.random.default_rng(4)
     image = rng.uniform(size=(1, 2, 6, 5)).astype(np.float32)
