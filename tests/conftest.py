@@ -3,6 +3,10 @@ import os
 
 import pytest
 
+# Before any test module imports mujoco: MuJoCo picks its GL backend when it loads, and a test
+# may load it before vfmpc.sim (which sets the same default).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 
 @pytest.fixture(scope="module")
 def env():

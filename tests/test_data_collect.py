@@ -11,7 +11,6 @@ import h5py
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from vfmpc.data import shards as shard_io
 from vfmpc.data.collect import CollectConfig, collect, motion_share

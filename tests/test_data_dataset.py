@@ -1,5 +1,4 @@
 """PushDataset: windows match the shard contents, split by shard, corrupt shards are errors."""
-import os
 from pathlib import Path
 
 import h5py
@@ -7,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from vfmpc.data import PushDataset, ShardError
 from vfmpc.data.collect import CollectConfig, collect

@@ -6,7 +6,6 @@ killed writes leave no temporary files after the next start."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import warnings
 from pathlib import Path
@@ -15,7 +14,6 @@ import h5py
 import numpy as np
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 from vfmpc.cli import main as cli_main
 from vfmpc.data import PushDataset, ShardError

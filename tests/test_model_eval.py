@@ -3,7 +3,6 @@ collected-format shards, and the shipped default checkpoint."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -1,8 +1,4 @@
 """Ground-truth camera helpers agree with MuJoCo's renderer and with each other."""
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import numpy as np
 import pytest
 

@@ -1,8 +1,4 @@
 """PushEnv: Gymnasium conformance, determinism, physics behaviour, cloning, bad input."""
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import gymnasium as gym
 import mujoco
 import numpy as np
