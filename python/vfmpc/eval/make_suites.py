@@ -46,6 +46,13 @@ the point (tune only: report on ``track``): hide and sweep pushes alternately, d
 servo's pushes, which go the whole way in a few steps, then arrive at different speeds), every
 shape and every colour class (bright, dark, grey, low contrast and pale), every camera, and the
 usual distractors; a ground-truth servo push checks that the rod hides the point at least once.
+``track_early_tune`` — 24 tasks for choosing tracker settings against the rod arriving over the
+point *early*, before the track has seen the face move (tune only: report on ``track``): drawn
+like ``track_arrive_tune``'s from a fifth seed (19017), but the pusher starts 1-3 cm from the
+object (hide) or 3-5 cm before it (sweep), and a ground-truth servo push must hide the point
+within its first three steps; every shape, every camera, the colour classes of
+``track_arrive_tune`` with pale ones (most near the rod's colour) twice as often, two in three
+points 3-6 mm inside an edge.
 """
 from __future__ import annotations
 
@@ -68,7 +75,7 @@ SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017, "mixed": 9017, "mi
                # The tracking suites' seeds were taken before the mixed ones; their generator differs.
                "track": 9017, "track_tune": 11017,
                # Seeds neither tracking suite nor the third check draw (13017) used.
-               "track_occlude_tune": 15017, "track_arrive_tune": 17017}
+               "track_occlude_tune": 15017, "track_arrive_tune": 17017, "track_early_tune": 19017}
 # Suites built by _push_task (the others by _rotate_task or, the tracking suites, their own),
 # and those of them with mixed objects.
 PUSH_SUITES = ("default", "tune", "mixed", "mixed_tune")
@@ -79,7 +86,7 @@ MIXED_DISTRACTORS = (1, 2)
 # Distractor gaps (m) beyond the target's footprint circle and between objects: close enough
 # to be clutter in a 0.36 m bin (the default suites' 0.06 + 0.04 seldom leaves room).
 MIXED_CLEARANCE = (0.02, 0.015)
-TRACK_SUITES = ("track", "track_tune", "track_occlude_tune", "track_arrive_tune")
+TRACK_SUITES = ("track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune")
 TRACK_TASKS = 24
 OCCLUDE_TASKS = 24
 # track_arrive_tune: task i is hide or sweep (i % 2), shape TRACK_SHAPES[(i // 2) % 4], colour
@@ -88,6 +95,12 @@ ARRIVE_COLOURS = ("bright", "dark", "grey", "low_contrast", "pale")
 ARRIVE_HIDE_SPREAD = 60.0  # degrees either side of straight away from the camera (track: 35)
 ARRIVE_SWEEP_SPREAD = 40.0  # degrees either side of sideways (track: 20)
 ARRIVE_GOAL_PX = (4.0, 8.0)  # goal distance at 64x64 (track: 4-6)
+# track_early_tune: as track_arrive_tune, colour class EARLY_COLOURS[(i // 2) % 6], the pusher
+# near the object and the rod over the point within EARLY_STEPS steps of the servo's push.
+EARLY_COLOURS = ("bright", "dark", "pale", "grey", "low_contrast", "pale")
+EARLY_HIDE_GAP = (0.01, 0.03)  # metres from the object's footprint circle to the pusher (track: 2.5-5 cm)
+EARLY_SWEEP_RUN = (0.03, 0.05)  # metres the sweeping pusher starts before the object (track: 5-8 cm)
+EARLY_STEPS = 3
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 
 
@@ -465,9 +478,9 @@ def hidden(env: Any, designated: list[dict], size: int = _CHECK_SIZE) -> list[bo
     return out
 
 
-def _servo_hides(env: Any, task: dict[str, Any]) -> tuple[int, bool]:
+def _servo_hides(env: Any, task: dict[str, Any]) -> tuple[int, bool, int | None]:
     """Push ``task`` with the ground-truth servo: (steps with a hidden point, the points are
-    visible again at the end)."""
+    visible again at the end, the first step that hides one or None)."""
     from vfmpc.control import OracleTracker, Servo
     from vfmpc.eval.tasks import parse_tasks
 
@@ -476,21 +489,25 @@ def _servo_hides(env: Any, task: dict[str, Any]) -> tuple[int, bool]:
     start, goals = parsed.resolve(env, IMAGE_SIZE)
     servo = Servo()
     servo.reset(env, obs, start, goals, OracleTracker(parsed.designated, IMAGE_SIZE))
-    count, last = 0, False
-    for _ in range(parsed.steps):
+    count, last, first = 0, False, None
+    for step in range(1, parsed.steps + 1):
         obs, _, _, truncated, _ = env.step(servo.act(env, obs))
         last = any(hidden(env, task["designated"]))
         count += int(last)
+        if last and first is None:
+            first = step
         if truncated:
             break
-    return count, not last
+    return count, not last, first
 
 
 def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = False,
-                arrive: bool = False) -> dict[str, Any]:
+                arrive: bool = False, early: bool = False) -> dict[str, Any]:
     """Task ``index`` of a tracking suite (see the module docstring); with ``occlude``, of
     ``track_occlude_tune`` (hide or sweep, a pale target, a same-coloured distractor beside);
-    with ``arrive``, of ``track_arrive_tune`` (hide or sweep, pushes spread wider)."""
+    with ``arrive``, of ``track_arrive_tune`` (hide or sweep, pushes spread wider); with
+    ``early``, of ``track_early_tune`` (as ``arrive``, the rod over the point within
+    ``EARLY_STEPS`` steps)."""
     from vfmpc.sim import objects as lib
     from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
 
@@ -500,11 +517,15 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         kind, colour_class = ("hide", "sweep")[index % 2], "pale"
     if arrive:
         kind, colour_class = ("hide", "sweep")[index % 2], ARRIVE_COLOURS[(index // 2) % len(ARRIVE_COLOURS)]
-    hide_spread, sweep_spread = (ARRIVE_HIDE_SPREAD, ARRIVE_SWEEP_SPREAD) if arrive else (35.0, 20.0)
-    goal_px = ARRIVE_GOAL_PX if arrive else (4.0, 6.0)
+    if early:
+        kind, colour_class = ("hide", "sweep")[index % 2], EARLY_COLOURS[(index // 2) % len(EARLY_COLOURS)]
+    wide = arrive or early
+    hide_spread, sweep_spread = (ARRIVE_HIDE_SPREAD, ARRIVE_SWEEP_SPREAD) if wide else (35.0, 20.0)
+    goal_px = ARRIVE_GOAL_PX if wide else (4.0, 6.0)
+    hide_gap, sweep_run = (EARLY_HIDE_GAP, EARLY_SWEEP_RUN) if early else ((0.025, 0.05), (0.05, 0.08))
     while True:
         # (occluding and arriving tasks alternate hide and sweep: each kind meets every shape)
-        shape = TRACK_SHAPES[(index // 2 if occlude or arrive else index) % len(TRACK_SHAPES)]
+        shape = TRACK_SHAPES[(index // 2 if occlude or wide else index) % len(TRACK_SHAPES)]
         if kind == "rotate":
             shape = "box" if rng.random() < 0.5 else "T"
         size = _size(rng, shape, elongated=kind == "rotate")
@@ -543,11 +564,11 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
                 goal_angle = float(rng.uniform(-math.pi, math.pi))
             direction = np.array([math.cos(goal_angle), math.sin(goal_angle)])
             if kind == "sweep":
-                pusher = pos - rng.uniform(0.05, 0.08) * direction - np.array([0.0, radius + rng.uniform(0.015, 0.035)])
+                pusher = pos - rng.uniform(*sweep_run) * direction - np.array([0.0, radius + rng.uniform(0.015, 0.035)])
             else:
                 behind_angle = goal_angle + math.radians(rng.uniform(-30.0, 30.0))
-                pusher = pos - (radius + rng.uniform(0.025, 0.05)) * np.array([math.cos(behind_angle), math.sin(behind_angle)])
-            locals_ = [_designated_point(rng, shape, size, near_edge=rng.random() < 0.5)]
+                pusher = pos - (radius + rng.uniform(*hide_gap)) * np.array([math.cos(behind_angle), math.sin(behind_angle)])
+            locals_ = [_designated_point(rng, shape, size, near_edge=rng.random() < (2 / 3 if early else 0.5))]
         if np.any(np.abs(pusher) > PUSHER_LIMIT) or _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + 0.006:
             continue
         target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.3)),
@@ -587,8 +608,10 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         task = {"name": name, "seed": index, "robot": index % 10, "steps": STEPS, "pusher": scene["pusher"],
                 "objects": objects, "designated": designated, "goals": goals}
         if kind in ("hide", "sweep"):
-            count, seen_again = _servo_hides(env, task)
+            count, seen_again, first = _servo_hides(env, task)
             if count == 0 or (kind == "sweep" and not seen_again):
+                continue
+            if early and first > EARLY_STEPS:
                 continue
         return task
 
@@ -614,6 +637,10 @@ DESCRIPTIONS = {
     "track_arrive_tune": "24 tracking tasks for choosing tracker settings against the pusher rod arriving "
     "over the point (report on 'track'): hide and sweep pushes in directions spread wider than 'track', "
     "goals 4-8 px away, every shape, colour class and camera; generated by python -m vfmpc.eval.make_suites",
+    "track_early_tune": "24 tracking tasks for choosing tracker settings against the pusher rod arriving "
+    "over the point early (report on 'track'): hide and sweep pushes starting near the object, the rod over "
+    "the point within the servo's first 3 steps; every shape, camera and colour class, pale ones twice as "
+    "often; generated by python -m vfmpc.eval.make_suites",
     "track_occlude_tune": "24 tracking tasks for choosing tracker settings against the pusher rod "
     "(report on 'track'): hide and sweep pushes of pale targets (the near-white rod's colours) with "
     "a same-coloured distractor beside; generated by python -m vfmpc.eval.make_suites",
@@ -632,7 +659,8 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
             tasks = [_push_task(env, rng, i, mixed=name in MIXED_SUITES) for i in range(count)]
         elif name in TRACK_SUITES:
             tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune",
-                                 arrive=name == "track_arrive_tune") for i in range(count)]
+                                 arrive=name == "track_arrive_tune", early=name == "track_early_tune")
+                     for i in range(count)]
         else:
             tasks = [_rotate_task(env, rng, i) for i in range(count)]
     finally:
