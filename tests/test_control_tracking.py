@@ -187,6 +187,40 @@ def test_the_rod_arriving_over_the_face_does_not_pull_the_estimate_off(side, slo
     assert errors.max() <= 2.0, errors
 
 
+def _disc_scene(centre: np.ndarray, colour: tuple[int, int, int], radius: float) -> np.ndarray:
+    """A cylinder's top seen obliquely: a flat-shaded ellipse over its darker side."""
+    canvas = np.full((SIZE * SUPER, SIZE * SUPER, 3), BACKGROUND, np.uint8)
+    side = tuple(int(0.6 * v) for v in colour)
+    c = np.round(np.asarray(centre) * SUPER).astype(int)
+    axes = (int(radius * SUPER), int(0.7 * radius * SUPER))
+    for k in range(1, 9):
+        cv2.ellipse(canvas, (int(c[0]), int(c[1]) + k * SUPER), axes, 0, 0, 360, side, -1)
+    cv2.ellipse(canvas, (int(c[0]), int(c[1])), axes, 0, 0, 360, colour, -1)
+    return _to_frame(canvas)
+
+
+@pytest.mark.parametrize("colour,jump,rod_width", [((200, 200, 196), 8.0, 10.0), ((60, 120, 200), 8.0, 11.0),
+                                                   ((200, 60, 60), 11.0, 11.0)])
+def test_a_small_face_the_rod_arrives_over_as_it_starts_moving_is_followed(colour, jump, rod_width):
+    """The rod comes in from the side over a small round face and covers all but its rims in
+    the step it starts pushing it 2-3 px (task resolution) a step: ECC cannot converge on the
+    little that is seen, the template match still finds the face, and every step stays within
+    2 px. (Holding the track while no registration converged: up to 5.9 px here.)"""
+    centre0 = np.array([128.0, 130.0])
+    moves = [0.0, 0.0, jump, 0.7 * jump, 0.3 * jump, 0.0, 0.0, 0.0, 0.0]
+    rod = [-60.0, -45.0, 0.0, 0.0, 0.0, 60.0, 60.0, 60.0, 60.0]  # columns from the face's centre
+    frames, truth, travelled = [], [], 0.0
+    for move, off in zip(moves, rod):
+        travelled += move
+        centre = centre0 + travelled * np.array([1.0, -0.4])
+        truth.append(centre.copy())
+        frames.append(_shaded_rod(_disc_scene(centre, colour, 14.0), centre[0] + off, half_width=rod_width,
+                                  bottom=centre[1] + 22.0))
+    errors = _run(frames, truth)
+    assert errors.max() <= 2.0, errors
+    assert errors[-3:].max() < 0.2, errors
+
+
 def test_the_rod_mask_takes_the_shaded_rod_and_no_face():
     """The rod is the region of its colour, shaded, reaching the image's border; a face of
     the rod's colour lit from above, a dark grey object and the table are not rod."""

@@ -142,6 +142,8 @@ _HOLD_DISCOUNT = 0.1  # how much worse than the unmoved template a far move may 
 # seen pixels agree, so hiding a part of the face under the rod neither costs a right fit
 # nor pays a wrong one much.
 _HIDDEN_AGREEMENT = 0.95
+_FACE_AGREEMENT = 0.25  # least agreement of the seen face pixels of any candidate
+_FACE_SEEN = 0.1  # share of the face that must be seen for that rule to apply
 _JUMP_OUTLINE = 0.5  # least agreement of the seen ring round the face for a candidate beyond the free jump
 _REFINE_GAIN = 0.002  # agreement an affine refinement must add to replace the rigid fit
 _REFINE_MOVE = 0.5  # task px it may move a point at most
@@ -536,14 +538,24 @@ class FlowTracker:
         anchors = self._anchors[face.anchors]
         for s in starts:
             refined = self._register(face, channel, known, s, lo, motion, rectify=True)
+            if refined is None and np.abs(s - matched).max() <= 1e-3:
+                # The match itself competes when its registration fails: as the rod arrives
+                # over a small face, the little that is seen of it beside the rod gives ECC
+                # too little to converge on, while the match still finds the face's outline.
+                refined = matched
             if refined is None or abs(_angle(_compose(refined, _inverse(face.warp))[:, :2])) > self.max_turn:
                 continue
             jump = min(np.abs(_apply(refined - guess, anchors)).max() for guess in (predicted, face.warp)) / self.scale
             jump = max(jump - _FREE_JUMP, 0.0)
-            agreement, outline = self._agreement(face, channel, known, refined, lo, outline=True)
+            agreement, outline, inside = self._agreement(face, channel, known, refined, lo, outline=True)
             if jump > 0 and outline < _JUMP_OUTLINE:
                 # A jump must show the face's outline: a ring that mostly has the face's
                 # colour is a larger region of it (a same-coloured object) the face slid into.
+                continue
+            if inside is not None and inside < _FACE_AGREEMENT:
+                # Where it says the face is seen, a candidate must show the face's colour: a
+                # fit that lays the face on the table beside the arriving rod, its ring on
+                # plain table and the rest under the rod, scores well without it.
                 continue
             score = agreement - self.jump_cost * jump**2
             if score > best_score:
@@ -583,7 +595,8 @@ class FlowTracker:
         """How well the region matches the template under ``warp``: the mean over the
         template's support of 1 - |difference| / ``occlusion`` (at least 0), where a pixel
         under an occluder counts ``_HIDDEN_AGREEMENT`` — the same yardstick for every
-        candidate. With ``outline``, (that, the mean over the seen ring round the face).
+        candidate. With ``outline``, (that, the mean over the seen ring round the face, the mean
+        over the seen face — None when less than ``_FACE_SEEN`` of it is seen).
 
         Hidden pixels count about what a right fit's seen ones agree: at 1/2, a candidate
         gained by sliding the template's ring off the rod onto plain table (which agrees
@@ -601,7 +614,10 @@ class FlowTracker:
         if not outline:
             return score
         ring = visible & support & (face.template <= 0.5)
-        return score, float(agree[ring].mean()) if ring.any() else 1.0
+        inside = support & (face.template > 0.5)
+        seen_face = visible & inside
+        face_agreement = float(agree[seen_face].mean()) if seen_face.sum() >= _FACE_SEEN * inside.sum() else None
+        return score, float(agree[ring].mean()) if ring.any() else 1.0, face_agreement
 
     def _turned(self, face: _Face, warp: np.ndarray, degrees: float) -> np.ndarray:
         """``warp`` followed by a turn of the face by ``degrees`` about its centre (in its
