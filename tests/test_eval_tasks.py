@@ -252,15 +252,15 @@ def test_the_occluding_suite_holds_pale_targets_beside_their_twins_under_the_rod
     assert sum(near) >= 12
 
 
-def test_the_track_arrive_suite_brings_the_rod_over_every_kind_of_face():
-    """``track_arrive_tune``: hide and sweep pushes only, every shape, every camera, every
-    colour class (bright, dark, grey, near the table's or the walls' colour, pale), push
-    directions spread wider than ``track``'s, goals up to 8 px away; no scene of ``track``."""
+def _check_rod_suite(name: str, rod_coloured: int):
+    """A hide-and-sweep tracking suite: 24 tasks, every shape and camera, at least three bright,
+    three dark, three low-contrast targets and ``rod_coloured`` of the rod's own colour, no
+    scene of ``track``; returns it."""
     import colorsys
 
     from vfmpc.eval.make_suites import ROD_RGB, TABLE_RGB, WALL_RGB
 
-    suite = load_tasks("track_arrive_tune")
+    suite = load_tasks(name)
     assert len(suite.tasks) == 24 and suite.image_size == 64
     assert {t.name.split("_")[1] for t in suite.tasks} == {"hide", "sweep"}
     assert {t.objects[0]["shape"] for t in suite.tasks} == {"box", "cylinder", "L", "T"}
@@ -270,12 +270,20 @@ def test_the_track_arrive_suite_brings_the_rod_over_every_kind_of_face():
     assert sum(v >= 0.8 and s >= 0.55 for _, s, v in hsv) >= 3  # bright
     assert sum(v <= 0.3 for _, _, v in hsv) >= 3  # dark
     assert sum(min(np.abs(c - b).max() for b in (TABLE_RGB, WALL_RGB)) <= 0.1 for c in rgb) >= 3  # low contrast
-    assert sum(np.abs(c - ROD_RGB).max() <= 0.07 for c in rgb) >= 2  # the rod's own colour
+    assert sum(np.abs(c - ROD_RGB).max() <= 0.07 for c in rgb) >= rod_coloured  # the rod's own colour
+    track = {json.dumps(t.objects, sort_keys=True) for t in load_tasks("track").tasks}
+    assert not any(json.dumps(t.objects, sort_keys=True) in track for t in suite.tasks)
+    return suite
+
+
+def test_the_track_arrive_suite_brings_the_rod_over_every_kind_of_face():
+    """``track_arrive_tune``: hide and sweep pushes only, every shape, every camera, every
+    colour class (bright, dark, grey, near the table's or the walls' colour, pale), push
+    directions spread wider than ``track``'s, goals up to 8 px away; no scene of ``track``."""
+    suite = _check_rod_suite("track_arrive_tune", rod_coloured=2)
     distances = [float(np.hypot(*t.goals[0].value)) for t in suite.tasks if t.goals[0].kind == "offset_px"]
     assert len(distances) == 24
     assert max(distances) > 6.0 and min(distances) >= 4.0 - 1e-6 and max(distances) <= 8.0 + 1e-6
-    track = {json.dumps(t.objects, sort_keys=True) for t in load_tasks("track").tasks}
-    assert not any(json.dumps(t.objects, sort_keys=True) in track for t in suite.tasks)
 
 
 def test_the_track_early_suite_brings_the_rod_over_the_point_in_the_first_steps(env):
@@ -283,28 +291,14 @@ def test_the_track_early_suite_brings_the_rod_over_the_point_in_the_first_steps(
     dark, low-contrast and pale targets (some of the rod's own colour), most points near an
     edge; a ground-truth servo push hides the point within its first three steps; no scene of
     ``track``."""
-    import colorsys
+    from vfmpc.eval.make_suites import EARLY_STEPS, _servo_hides, edge_distance
 
-    from vfmpc.eval.make_suites import EARLY_STEPS, ROD_RGB, TABLE_RGB, WALL_RGB, _servo_hides, edge_distance
-
-    suite = load_tasks("track_early_tune")
-    assert len(suite.tasks) == 24 and suite.image_size == 64
-    assert {t.name.split("_")[1] for t in suite.tasks} == {"hide", "sweep"}
-    assert {t.objects[0]["shape"] for t in suite.tasks} == {"box", "cylinder", "L", "T"}
-    assert {t.robot for t in suite.tasks} == set(range(10))
-    rgb = [np.asarray(t.objects[0]["rgba"][:3]) for t in suite.tasks]
-    hsv = [colorsys.rgb_to_hsv(*c) for c in rgb]
-    assert sum(v >= 0.8 and s >= 0.55 for _, s, v in hsv) >= 3  # bright
-    assert sum(v <= 0.3 for _, _, v in hsv) >= 3  # dark
-    assert sum(min(np.abs(c - b).max() for b in (TABLE_RGB, WALL_RGB)) <= 0.1 for c in rgb) >= 3  # low contrast
-    assert sum(np.abs(c - ROD_RGB).max() <= 0.07 for c in rgb) >= 4  # the rod's own colour
+    suite = _check_rod_suite("track_early_tune", rod_coloured=4)
     edges = [edge_distance(t.objects[0]["shape"], t.objects[0]["size"], t.designated[0].local) for t in suite.tasks]
     assert sum(d <= 0.006 for d in edges) >= 12
-    for task in suite.tasks[:4]:  # the whole suite: ~25 s
+    for task in suite.tasks[:4]:  # (the first four: a servo push each)
         count, _, first = _servo_hides(env, task.to_dict())
         assert count >= 1 and first <= EARLY_STEPS, (task.name, first)
-    track = {json.dumps(t.objects, sort_keys=True) for t in load_tasks("track").tasks}
-    assert not any(json.dumps(t.objects, sort_keys=True) in track for t in suite.tasks)
 
 
 def test_tracking_suites_cover_what_a_scene_holds(env):

@@ -28,9 +28,11 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    best with the template, less a cost for a jump beyond ``_FREE_JUMP`` px, wins; a hidden
    pixel counts about what a right fit's seen ones agree (``_HIDDEN_AGREEMENT``), so moving
    the template off the arriving rod earns nothing, and a candidate beyond the free jump
-   must show the face's outline (``_JUMP_OUTLINE``). Holding still competes at a discount,
-   and the track holds while nothing converges (the point hidden) and registers again once
-   the face is seen.
+   must show the face's outline (``_JUMP_OUTLINE``), and one that sees enough of the face
+   must show its colour there (``_FACE_AGREEMENT``). When the match's own registration fails
+   (the rod over all but the rims of a small face), the match competes unrefined. Holding
+   still competes at a discount, and the track holds while nothing converges (the point
+   hidden) and registers again once the face is seen.
 3. **Round faces** (a cylinder's top) only translate: a uniformly coloured cylinder's turning
    cannot be seen, so a point off its centre is lost by as much as the cylinder turns.
 4. **Foreshortening.** The camera looks obliquely at the table, so a turn of an object is no
