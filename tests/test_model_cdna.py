@@ -9,7 +9,7 @@ import torch
 
 import vfmpc
 from vfmpc.model import CDNA, CDNAConfig, VideoPredictor, apply_cdna, apply_dna
-from vfmpc.model.cdna import ground_truth_count
+from vfmpc.model.cdna import ConvLSTMCell, ground_truth_count
 from vfmpc.model.predictor import configure_threads
 
 
@@ -204,6 +204,19 @@ def test_shared_context_equals_naive_batch(transform):
             assert b is None
         else:
             np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4)
+
+
+def test_lstm_cell_with_a_shared_state_equals_the_state_repeated():
+    torch.manual_seed(3)
+    cell = ConvLSTMCell(4, 6)
+    x = torch.randn(5, 4, 8, 8)
+    h, c = torch.randn(1, 6, 8, 8), torch.randn(1, 6, 8, 8)
+    split_h, (_, split_c) = cell(x, (h, c), shared_state=True)
+    full_h, (_, full_c) = cell(x, (h.expand(5, -1, -1, -1), c.expand(5, -1, -1, -1)))
+    torch.testing.assert_close(split_h, full_h, atol=1e-6, rtol=0)
+    torch.testing.assert_close(split_c, full_c, atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="shared_state"):
+        cell(x, (h.expand(2, -1, -1, -1), c.expand(2, -1, -1, -1)), shared_state=True)
 
 
 def test_each_sample_is_independent_of_the_others():

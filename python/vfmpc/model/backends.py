@@ -273,9 +273,16 @@ class ArtefactBackend:
             )
 
 
-# AOTInductor's settings: the weights frozen into the code (constant-folded, convolutions
-# prepacked for oneDNN).
-INDUCTOR_CONFIGS: dict[str, Any] = {"freezing": True}
+# AOTInductor's settings (part of the artefact key): the weights frozen into the code
+# (constant-folded, convolutions prepacked for oneDNN); tanh as 2/(1+exp(-2x))-1 instead of
+# SLEEF's tanh, and the group norms' variance in two passes instead of Welford's one (which
+# divides per element). On the ten-mask checkpoint at M=20, 1 thread, the two together took the
+# package from 147-153 to 131-139 ms of CPU, outputs within 5e-6 of eager (README, "Model speed").
+INDUCTOR_CONFIGS: dict[str, Any] = {
+    "freezing": True,
+    "cpp.use_decompose_tanh": True,
+    "cpp.use_two_step_variance_threshold": 1 << 20,
+}
 
 
 class CompiledBackend(ArtefactBackend):

@@ -110,12 +110,26 @@ class ConvLSTMCell(nn.Module):
         self.channels = channels
         self.gates = nn.Conv2d(in_channels + channels, 4 * channels, filter_size, padding=filter_size // 2)
 
-    def forward(self, x: Tensor, state: tuple[Tensor, Tensor] | None) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+    def forward(self, x: Tensor, state: tuple[Tensor, Tensor] | None,
+                shared_state: bool = False) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """`shared_state`: the state (h, c) has batch 1 and stands for every sample of `x`
+        (the planner's context); the gate convolution is then split along its input channels,
+        ``W ⋆ [x; h] = W_x ⋆ x + W_h ⋆ h``, so that its recurrent part runs once instead of
+        once per sample (the same sum, other rounding)."""
         if state is None:
             zeros = x.new_zeros(x.shape[0], self.channels, x.shape[2], x.shape[3])
             state = (zeros, zeros)
         h, c = state
-        i, j, f, o = self.gates(torch.cat([x, h], dim=1)).chunk(4, dim=1)
+        if shared_state:
+            if h.shape[0] != 1:
+                raise ValueError(f"shared_state: the state must have batch 1, got {h.shape[0]}")
+            weight, pad = self.gates.weight, self.gates.padding
+            inputs = x.shape[1]
+            gates = F.conv2d(x, weight[:, :inputs], self.gates.bias, padding=pad) + F.conv2d(
+                h, weight[:, inputs:], None, padding=pad)
+        else:
+            gates = self.gates(torch.cat([x, h], dim=1))
+        i, j, f, o = gates.chunk(4, dim=1)
         c = c * torch.sigmoid(f + 1.0) + torch.sigmoid(i) * torch.tanh(j)
         h = torch.tanh(c) * torch.sigmoid(o)
         return h, (h, c)
@@ -258,40 +272,46 @@ class CDNA(nn.Module):
     def initial_states(self) -> LSTMStates:
         return [None] * self.num_lstms
 
-    def encode(self, image: Tensor, states: LSTMStates) -> Encoded:
-        """Action-independent encoder of one step. image [B, 3, h, w] in [0, 1]."""
+    def encode(self, image: Tensor, states: LSTMStates, shared_states: bool = False) -> Encoded:
+        """Action-independent encoder of one step. image [B, 3, h, w] in [0, 1].
+        `shared_states`: the states of LSTMs 1–4 have batch 1 and stand for all B samples
+        (``ConvLSTMCell.forward``'s `shared_state`)."""
         states = list(states)
+        shared = shared_states
         enc0 = F.relu(self.norm0(self.enc0(image)))
-        h1, states[0] = self.lstm1(enc0, states[0])
+        h1, states[0] = self.lstm1(enc0, states[0], shared)
         h1 = self.norm1(h1)
-        h2, states[1] = self.lstm2(h1, states[1])
+        h2, states[1] = self.lstm2(h1, states[1], shared)
         h2 = self.norm2(h2)
         enc1 = F.relu(self.enc1(h2))
-        h3, states[2] = self.lstm3(enc1, states[2])
+        h3, states[2] = self.lstm3(enc1, states[2], shared)
         h3 = self.norm3(h3)
-        h4, states[3] = self.lstm4(h3, states[3])
+        h4, states[3] = self.lstm4(h3, states[3], shared)
         h4 = self.norm4(h4)
         enc2 = F.relu(self.enc2(h4))
         return Encoded(enc0=enc0, enc1=enc1, enc2=enc2, states=states)
 
     def decode(
-        self, enc: Encoded, image: Tensor, state: Tensor, action: Tensor, cdna_operator: CDNAOperator = apply_cdna
+        self, enc: Encoded, image: Tensor, state: Tensor, action: Tensor, cdna_operator: CDNAOperator = apply_cdna,
+        shared_states: bool = False,
     ) -> tuple[StepOutput, LSTMStates]:
         """The rest of one step: tile action and state into the bottleneck, decode the flow and
         apply it to `image` [B, 3, h, w]. state [B, S], action [B, A]. `cdna_operator`:
-        :func:`apply_cdna` or :func:`apply_cdna_shifted` (the same operator)."""
+        :func:`apply_cdna` or :func:`apply_cdna_shifted` (the same operator). `shared_states`:
+        the states of LSTMs 5–7 have batch 1 and stand for all B samples."""
         states = list(enc.states)
+        shared = shared_states
         state_action = torch.cat([action, state], dim=1)
         bottleneck = enc.enc2
         smear = state_action[:, :, None, None].expand(-1, -1, *bottleneck.shape[2:])
         enc3 = F.relu(self.enc3(torch.cat([bottleneck, smear], dim=1)))
-        h5, states[4] = self.lstm5(enc3, states[4])
+        h5, states[4] = self.lstm5(enc3, states[4], shared)
         h5 = self.norm5(h5)
         enc4 = F.relu(self.enc4(h5))
-        h6, states[5] = self.lstm6(enc4, states[5])
+        h6, states[5] = self.lstm6(enc4, states[5], shared)
         h6 = torch.cat([self.norm6(h6), enc.enc1], dim=1)  # skip connection at 16×16
         enc5 = F.relu(self.enc5(h6))
-        h7, states[6] = self.lstm7(enc5, states[6])
+        h7, states[6] = self.lstm7(enc5, states[6], shared)
         h7 = torch.cat([self.norm7(h7), enc.enc0], dim=1)  # skip connection at 32×32
         enc6 = F.relu(self.norm8(self.enc6(h7)))
         next_state = self.state_head(state_action)

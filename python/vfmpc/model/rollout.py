@@ -2,8 +2,9 @@
 
 ``FlowRollout(model)(context_images, context_states, actions)`` is ``predict_flows`` without
 the numpy boundary: the two context frames go through the network once at batch 1, their
-recurrent state and skip activations are broadcast (views) to the M samples, and H decode
-steps run at batch M. It takes and returns tensors only, with no Python state that depends
+skip activations are broadcast (views) to the M samples, and H decode steps run at batch M;
+the recurrent states stay at batch 1 while they are still the context's (the first decode,
+the second encode), and those steps convolve them once for all samples. It takes and returns tensors only, with no Python state that depends
 on the values, so ``torch.compile``, ``torch.export`` and the ONNX exporter see the whole
 rollout as one graph (H unrolled, M a dynamic dimension).
 """
@@ -43,19 +44,17 @@ class FlowRollout(nn.Module):
         zero_action = actions.new_zeros(1, actions.shape[2])
         _, lstm = model.step(first_image, first_state, zero_action, model.initial_states(), self.cdna_operator)
         enc = model.encode(image, lstm)
-        # Every LSTM has a state after the first context step, so none of these is None.
-        enc = Encoded(
-            enc0=expand_batch(enc.enc0, m),
-            enc1=expand_batch(enc.enc1, m),
-            enc2=expand_batch(enc.enc2, m),
-            states=[(expand_batch(s[0], m), expand_batch(s[1], m)) for s in enc.states],  # type: ignore[index]
-        )
+        # The recurrent states stay at batch 1 for as long as they are the context's: LSTMs
+        # 5-7 until the first decode, LSTMs 1-4 until the second encode; those steps run the
+        # recurrent half of their gate convolutions once (``shared_states``).
+        enc = Encoded(enc0=expand_batch(enc.enc0, m), enc1=expand_batch(enc.enc1, m),
+                      enc2=expand_batch(enc.enc2, m), states=enc.states)
         image, state = expand_batch(image, m), expand_batch(state, m)
         steps = []
         for t in range(horizon):
             if t > 0:
-                enc = model.encode(image, lstm)
-            out, lstm = model.decode(enc, image, state, actions[:, t], self.cdna_operator)
+                enc = model.encode(image, lstm, shared_states=t == 1)
+            out, lstm = model.decode(enc, image, state, actions[:, t], self.cdna_operator, shared_states=t == 0)
             image, state = out.image, out.state
             steps.append(out)
         images = torch.stack([s.image for s in steps], dim=1).permute(0, 1, 3, 4, 2)
