@@ -49,9 +49,9 @@ from vfmpc.model.rollout import FlowRollout, output_names
 BACKENDS = ("eager", "compiled", "onnx")
 BACKEND_CHOICES = ("auto", *BACKENDS)
 # What "auto" tries, in order. benches/model_speed.py on the shared 2-core VM (README, "Model
-# speed"), ten-mask checkpoint: compiled beat eager 1.28-1.36x in CPU time at 1 thread (how
-# vfmpc runs there) and 1.14-1.79x at 2 contended threads; ONNX Runtime was 0.84-1.01x at 1
-# thread and 0.80-1.26x at 2, so it only serves where no C++ compiler is.
+# speed"), ten-mask checkpoint: compiled beat eager 1.37-1.44x in CPU time at 1 thread (how
+# vfmpc runs there) and 1.39-1.57x at 2 contended threads; ONNX Runtime was 0.82-0.92x at 1
+# thread and 0.90-0.99x at 2, so it only serves where no C++ compiler is.
 AUTO_ORDER = ("compiled", "onnx", "eager")
 BACKEND_ENV = "VFMPC_BACKEND"
 # A built artefact must reproduce eager's outputs this closely (float32, same operator).

@@ -277,16 +277,15 @@ class CDNA(nn.Module):
         `shared_states`: the states of LSTMs 1–4 have batch 1 and stand for all B samples
         (``ConvLSTMCell.forward``'s `shared_state`)."""
         states = list(states)
-        shared = shared_states
         enc0 = F.relu(self.norm0(self.enc0(image)))
-        h1, states[0] = self.lstm1(enc0, states[0], shared)
+        h1, states[0] = self.lstm1(enc0, states[0], shared_states)
         h1 = self.norm1(h1)
-        h2, states[1] = self.lstm2(h1, states[1], shared)
+        h2, states[1] = self.lstm2(h1, states[1], shared_states)
         h2 = self.norm2(h2)
         enc1 = F.relu(self.enc1(h2))
-        h3, states[2] = self.lstm3(enc1, states[2], shared)
+        h3, states[2] = self.lstm3(enc1, states[2], shared_states)
         h3 = self.norm3(h3)
-        h4, states[3] = self.lstm4(h3, states[3], shared)
+        h4, states[3] = self.lstm4(h3, states[3], shared_states)
         h4 = self.norm4(h4)
         enc2 = F.relu(self.enc2(h4))
         return Encoded(enc0=enc0, enc1=enc1, enc2=enc2, states=states)
@@ -300,18 +299,17 @@ class CDNA(nn.Module):
         :func:`apply_cdna` or :func:`apply_cdna_shifted` (the same operator). `shared_states`:
         the states of LSTMs 5–7 have batch 1 and stand for all B samples."""
         states = list(enc.states)
-        shared = shared_states
         state_action = torch.cat([action, state], dim=1)
         bottleneck = enc.enc2
         smear = state_action[:, :, None, None].expand(-1, -1, *bottleneck.shape[2:])
         enc3 = F.relu(self.enc3(torch.cat([bottleneck, smear], dim=1)))
-        h5, states[4] = self.lstm5(enc3, states[4], shared)
+        h5, states[4] = self.lstm5(enc3, states[4], shared_states)
         h5 = self.norm5(h5)
         enc4 = F.relu(self.enc4(h5))
-        h6, states[5] = self.lstm6(enc4, states[5], shared)
+        h6, states[5] = self.lstm6(enc4, states[5], shared_states)
         h6 = torch.cat([self.norm6(h6), enc.enc1], dim=1)  # skip connection at 16×16
         enc5 = F.relu(self.enc5(h6))
-        h7, states[6] = self.lstm7(enc5, states[6], shared)
+        h7, states[6] = self.lstm7(enc5, states[6], shared_states)
         h7 = torch.cat([self.norm7(h7), enc.enc0], dim=1)  # skip connection at 32×32
         enc6 = F.relu(self.norm8(self.enc6(h7)))
         next_state = self.state_head(state_action)
