@@ -36,7 +36,7 @@ from vfmpc import __version__ as vfmpc_version  # before torch: vfmpc sets OMP_W
 import torch
 
 from vfmpc.model import CDNA, CDNAConfig, VideoPredictor
-from vfmpc.model.backends import BACKENDS, missing_requirement
+from vfmpc.model.backends import BACKENDS, CPU_KERNEL_CONFIGS, missing_requirement
 from vfmpc.model.cdna import CONTEXT_FRAMES, GroundTruthChooser, apply_cdna_shifted
 from vfmpc.model.rollout import FlowRollout, output_names
 from vfmpc.model.train import TrainingLosses
@@ -185,7 +185,7 @@ def train_step_fn(config: CDNAConfig, batch: int, seq_len: int, compiled: bool) 
     actions = torch.rand(batch, seq_len - 1, config.action_dim) * 2 - 1
     gen = torch.Generator().manual_seed(0)
     losses = TrainingLosses(model, motion_weight=0.0, state_loss_weight=0.1)
-    forward = torch.compile(losses) if compiled else losses
+    forward = torch.compile(losses, options=dict(CPU_KERNEL_CONFIGS)) if compiled else losses  # as vfmpc train --compile
 
     def step() -> None:
         gt = GroundTruthChooser(batch, 1000, 300.0, gen, torch.device("cpu")).draw(seq_len)

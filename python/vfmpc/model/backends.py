@@ -278,11 +278,13 @@ class ArtefactBackend:
 # SLEEF's tanh, and the group norms' variance in two passes instead of Welford's one (which
 # divides per element). On the ten-mask checkpoint at M=20, 1 thread, the two together took the
 # package from 147-153 to 131-139 ms of CPU, outputs within 5e-6 of eager (README, "Model speed").
-INDUCTOR_CONFIGS: dict[str, Any] = {
-    "freezing": True,
+# `vfmpc train --compile` compiles with the two kernel settings too (freezing needs no grad):
+# 1.12x [1.09-1.13] eager per step with them, batch 16, 1 thread (README, "Model speed").
+CPU_KERNEL_CONFIGS: dict[str, Any] = {
     "cpp.use_decompose_tanh": True,
     "cpp.use_two_step_variance_threshold": 1 << 20,
 }
+INDUCTOR_CONFIGS: dict[str, Any] = {"freezing": True, **CPU_KERNEL_CONFIGS}
 
 
 class CompiledBackend(ArtefactBackend):

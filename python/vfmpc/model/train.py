@@ -40,6 +40,7 @@ from vfmpc.errors import InputError, InputNotFoundError, user_input
 from vfmpc.files import atomic_write, write_json_atomic
 from vfmpc.model.cdna import (CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters,
                               ground_truth_count, split_masks)
+from vfmpc.model.backends import CPU_KERNEL_CONFIGS
 from vfmpc.model.checkpoint import (
     FORMAT,
     VERSION,
@@ -470,7 +471,7 @@ def setup_run(
         if ranks.main:
             print("vfmpc train: compiling the training step (torch.compile; minutes on a 2-core CPU the first "
                   "time, then from inductor's cache)", file=sys.stderr)
-        run.losses = torch.compile(run.losses)  # type: ignore[assignment]
+        run.losses = torch.compile(run.losses, options=dict(CPU_KERNEL_CONFIGS))  # type: ignore[assignment]
     return run
 
 
