@@ -4,9 +4,10 @@
 the numpy boundary: the two context frames go through the network once at batch 1, their
 skip activations are broadcast (views) to the M samples, and H decode steps run at batch M;
 the recurrent states stay at batch 1 while they are still the context's (the first decode,
-the second encode), and those steps convolve them once for all samples. It takes and returns tensors only, with no Python state that depends
-on the values, so ``torch.compile``, ``torch.export`` and the ONNX exporter see the whole
-rollout as one graph (H unrolled, M a dynamic dimension).
+the second encode), and those steps convolve them once for all samples. It takes and returns
+tensors only, with no Python state that depends on the values, so ``torch.compile``,
+``torch.export`` and the ONNX exporter see the whole rollout as one graph (H unrolled, M a
+dynamic dimension).
 """
 from __future__ import annotations
 
