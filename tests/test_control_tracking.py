@@ -283,8 +283,10 @@ def test_bad_input_names_the_argument():
         tracker.reset_frame(frame, np.array([[32.0, 32.0], [64.0, 3.0]]))
     with pytest.raises(ValueError, match=r"pixels\[0\]"):
         tracker.reset_frame(frame, np.array([[-1.0, 10.0]]))
-    with pytest.raises(ValueError, match="pixels"):
+    with pytest.raises(ValueError, match=r"pixels: expected float \[P, 2\]"):
         tracker.reset_frame(frame, np.zeros(2))
+    with pytest.raises(ValueError, match=r"pixels\[1\]: \[nan, 3.0\] is not finite"):
+        tracker.reset_frame(frame, np.array([[32.0, 32.0], [np.nan, 3.0]]))
     tracker.reset_frame(frame, np.array([[32.0, 32.0]]))
     with pytest.raises(ValueError, match="frame"):
         tracker.update(np.zeros((32, 32, 3), np.uint8))

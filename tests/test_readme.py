@@ -39,3 +39,15 @@ def test_readme_own_loop_runs_visual_mpc_on_the_gymnasium_env():
     assert final < 0.5 * start  # the shipped model pushes the pixel most of the way
     promised = re.search(r"prints `([\d.]+ px -> [\d.]+ px from the goal)`", README.read_text()).group(1)
     assert result.stdout.strip() == promised
+
+
+def test_readme_tracker_example_follows_the_pushed_point():
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S) if "FlowTracker(" in b]
+    assert len(blocks) == 1, "README: one example of the tracker on its own"
+    env = {**os.environ, "VFMPC_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-c", blocks[0]], capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr
+    moved, error = map(float, re.fullmatch(r"moved ([\d.]+) px, tracked within ([\d.]+) px\n", result.stdout).groups())
+    assert moved > 3.0 and error < 1.0
+    promised = re.search(r"prints `(moved [\d.]+ px, tracked within [\d.]+ px)`", README.read_text()).group(1)
+    assert result.stdout.strip() == promised

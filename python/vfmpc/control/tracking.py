@@ -40,8 +40,8 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    learnt per face from its affine fits once it has turned (``_foreshortening``); the rigid
    fits are made in the plane rectified by J⁻¹.
 
-A point on the background (no object outline within ``radius``) warns and stays where it is;
-one outside the image raises ``ValueError`` naming it. ``FlowTrackerV1`` (``"flow_v1"``,
+A point on the background (its same-coloured region reaches ``radius`` round it) warns and
+stays where it is; one outside the image raises ``ValueError`` naming it. ``FlowTrackerV1`` (``"flow_v1"``,
 ``vfmpc.control.tracking_v1``) is the previous, DIS-flow tracker, kept for the comparison in
 ``vfmpc track-eval``; ``OracleTracker`` reads the simulator's ground truth (ablation only).
 """
@@ -384,11 +384,14 @@ class FlowTracker:
         """Start tracking ``pixels`` (task resolution) on the RGB frame ``frame``.
 
         A pixel outside the image raises ``ValueError`` naming it; a pixel on the background
-        (no object outline within ``radius``) warns and is tracked as background: it stays
+        (its same-coloured region reaches ``radius`` round it) warns and is tracked as background: it stays
         where it is."""
         pixels = np.asarray(pixels, dtype=np.float64)
-        if pixels.ndim != 2 or pixels.shape[1] != 2 or not np.all(np.isfinite(pixels)):
-            raise ValueError(f"pixels: expected finite float [P, 2], got shape {pixels.shape}")
+        if pixels.ndim != 2 or pixels.shape[1] != 2:
+            raise ValueError(f"pixels: expected float [P, 2] (row, col), got shape {pixels.shape}")
+        if not np.all(np.isfinite(pixels)):
+            i = int(np.flatnonzero(~np.all(np.isfinite(pixels), axis=1))[0])
+            raise ValueError(f"pixels[{i}]: {pixels[i].tolist()} is not finite")
         outside = np.flatnonzero(np.any((pixels < -0.5) | (pixels > self.image_size - 0.5), axis=1))
         if outside.size:
             i = int(outside[0])

@@ -160,8 +160,11 @@ class FlowTrackerV1:
     def reset_frame(self, frame: np.ndarray, pixels: np.ndarray) -> None:
         """Start tracking ``pixels`` (task resolution) on the RGB frame ``frame``."""
         pixels = np.asarray(pixels, dtype=np.float64)
-        if pixels.ndim != 2 or pixels.shape[1] != 2 or not np.all(np.isfinite(pixels)):
-            raise ValueError(f"pixels: expected finite float [P, 2], got shape {pixels.shape}")
+        if pixels.ndim != 2 or pixels.shape[1] != 2:
+            raise ValueError(f"pixels: expected float [P, 2] (row, col), got shape {pixels.shape}")
+        if not np.all(np.isfinite(pixels)):
+            i = int(np.flatnonzero(~np.all(np.isfinite(pixels), axis=1))[0])
+            raise ValueError(f"pixels[{i}]: {pixels[i].tolist()} is not finite")
         gray, lab = self._prepare(frame)
         self.pixels = pixels.copy()
         self._rng = np.random.default_rng(0)  # RANSAC draws: the same frames give the same track
