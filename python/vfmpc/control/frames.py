@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["rescale_pixels", "check_rgb", "apply_affine", "compose_affine", "IDENTITY"]
+__all__ = ["rescale_pixels", "check_pixels", "check_rgb", "apply_affine", "compose_affine", "IDENTITY"]
 
 
 def rescale_pixels(pixels: np.ndarray, from_size: int, to_size: int) -> np.ndarray:
@@ -17,6 +17,19 @@ def rescale_pixels(pixels: np.ndarray, from_size: int, to_size: int) -> np.ndarr
     if from_size == to_size:
         return pixels.copy()
     return (pixels + 0.5) * (to_size / from_size) - 0.5
+
+
+def check_pixels(pixels: np.ndarray) -> np.ndarray:
+    """Designated pixels as float64 ``[P, 2]`` (row, col); a wrong shape or a non-finite
+    pixel raises ``ValueError`` naming it."""
+    pixels = np.asarray(pixels, dtype=np.float64)
+    if pixels.ndim != 2 or pixels.shape[1] != 2:
+        raise ValueError(f"pixels: expected float [P, 2] (row, col), got shape {pixels.shape}")
+    bad = np.flatnonzero(~np.all(np.isfinite(pixels), axis=1))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"pixels[{i}]: {pixels[i].tolist()} is not finite")
+    return pixels
 
 
 def check_rgb(image: np.ndarray) -> np.ndarray:

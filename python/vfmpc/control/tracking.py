@@ -41,9 +41,9 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    fits are made in the plane rectified by J⁻¹.
 
 A point on the background (its same-coloured region reaches ``radius`` round it) warns and
-stays where it is; one outside the image raises ``ValueError`` naming it. ``FlowTrackerV1`` (``"flow_v1"``,
-``vfmpc.control.tracking_v1``) is the previous, DIS-flow tracker, kept for the comparison in
-``vfmpc track-eval``; ``OracleTracker`` reads the simulator's ground truth (ablation only).
+stays where it is; one outside the image raises ``ValueError`` naming it. ``FlowTrackerV1``
+(``"flow_v1"``, ``vfmpc.control.tracking_v1``) is the previous, DIS-flow tracker, kept for the
+comparison in ``vfmpc track-eval``; ``OracleTracker`` reads the simulator's ground truth (ablation only).
 """
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ from vfmpc.control.frames import IDENTITY as _IDENTITY
 from vfmpc.control.frames import apply_affine as _apply
 from vfmpc.control.frames import check_rgb as _check_rgb
 from vfmpc.control.frames import compose_affine as _compose
-from vfmpc.control.frames import rescale_pixels
+from vfmpc.control.frames import check_pixels, rescale_pixels
 
 __all__ = [
     "TRACKERS",
@@ -384,14 +384,9 @@ class FlowTracker:
         """Start tracking ``pixels`` (task resolution) on the RGB frame ``frame``.
 
         A pixel outside the image raises ``ValueError`` naming it; a pixel on the background
-        (its same-coloured region reaches ``radius`` round it) warns and is tracked as background: it stays
-        where it is."""
-        pixels = np.asarray(pixels, dtype=np.float64)
-        if pixels.ndim != 2 or pixels.shape[1] != 2:
-            raise ValueError(f"pixels: expected float [P, 2] (row, col), got shape {pixels.shape}")
-        if not np.all(np.isfinite(pixels)):
-            i = int(np.flatnonzero(~np.all(np.isfinite(pixels), axis=1))[0])
-            raise ValueError(f"pixels[{i}]: {pixels[i].tolist()} is not finite")
+        (its same-coloured region reaches ``radius`` round it) warns and is tracked as
+        background: it stays where it is."""
+        pixels = check_pixels(pixels)
         outside = np.flatnonzero(np.any((pixels < -0.5) | (pixels > self.image_size - 0.5), axis=1))
         if outside.size:
             i = int(outside[0])

@@ -26,7 +26,7 @@ from vfmpc.control.frames import IDENTITY as _IDENTITY
 from vfmpc.control.frames import apply_affine as _apply
 from vfmpc.control.frames import check_rgb as _check_rgb
 from vfmpc.control.frames import compose_affine as _compose
-from vfmpc.control.frames import rescale_pixels
+from vfmpc.control.frames import check_pixels, rescale_pixels
 
 __all__ = ["FlowTrackerV1"]
 
@@ -159,12 +159,7 @@ class FlowTrackerV1:
 
     def reset_frame(self, frame: np.ndarray, pixels: np.ndarray) -> None:
         """Start tracking ``pixels`` (task resolution) on the RGB frame ``frame``."""
-        pixels = np.asarray(pixels, dtype=np.float64)
-        if pixels.ndim != 2 or pixels.shape[1] != 2:
-            raise ValueError(f"pixels: expected float [P, 2] (row, col), got shape {pixels.shape}")
-        if not np.all(np.isfinite(pixels)):
-            i = int(np.flatnonzero(~np.all(np.isfinite(pixels), axis=1))[0])
-            raise ValueError(f"pixels[{i}]: {pixels[i].tolist()} is not finite")
+        pixels = check_pixels(pixels)
         gray, lab = self._prepare(frame)
         self.pixels = pixels.copy()
         self._rng = np.random.default_rng(0)  # RANSAC draws: the same frames give the same track

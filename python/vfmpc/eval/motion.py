@@ -6,8 +6,8 @@ PSNR rewards getting the background and the pusher right; a pushed object is a f
 baseline with the simulator's own pixel track, so every model is measured on the same
 frames and actions), and at every step the model is given the last two frames and the next
 ``horizon`` executed actions. The designated pixels' one-hot distributions are pushed through
-the predicted flow (``propagate_cdna``, or ``propagate_dense`` for a DNA model), and their expected positions are compared with the
-simulator's projection ``horizon`` steps later:
+the predicted flow (``propagate_cdna``, or ``propagate_dense`` for a DNA model), and their
+expected positions are compared with the simulator's projection ``horizon`` steps later:
 
 - ``error``: mean end-point error (px) of the expected position; ``stay`` is the same for a
   model that predicts no motion at all (the copy-last baseline of pixel motion);
@@ -27,9 +27,9 @@ With ``action_grid = n`` (``vfmpc model-eval --rank-actions n``) every window al
 outcome the planner has to choose among: ``n × n`` tied action sequences spread over the
 planner's default action box, each rolled out in a clone of the simulator at that step, with
 the designated pixels' true end positions. :func:`score_ranking` then scores those sequences
-the way ``VisualMPC`` does (``score_cdna``/``score_dense`` with its cost and pixel neighbourhood) and asks how
-good the model's choice is, over the *decisive* windows (where the choices' true final goal
-distances span at least ``min_spread`` px):
+the way ``VisualMPC`` does (``score_cdna``/``score_dense`` with its cost and pixel
+neighbourhood) and asks how good the model's choice is, over the *decisive* windows (where the
+choices' true final goal distances span at least ``min_spread`` px):
 
 - ``regret``: true goal distance of the model's best-scored sequence minus the best one's
   (px; 0 is a perfect choice; equal best scores count as a random pick among them), next to
