@@ -11,7 +11,6 @@ import h5py
 import numpy as np
 import pytest
 
-
 from vfmpc.data import shards as shard_io
 from vfmpc.data.collect import CollectConfig, collect, motion_share
 from vfmpc.files import TEMP_MARK

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-
 from vfmpc.data import PushDataset, ShardError
 from vfmpc.data.collect import CollectConfig, collect
 

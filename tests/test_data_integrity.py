@@ -14,7 +14,6 @@ import h5py
 import numpy as np
 import pytest
 
-
 from vfmpc.cli import main as cli_main
 from vfmpc.data import PushDataset, ShardError
 from vfmpc.data import shards as shard_io
