@@ -8,6 +8,9 @@
    and 32 × widths ¼ and ½.
 4. Start-up: ``load_predictor`` + ``prepare`` from a warm cache (what a second ``vfmpc demo``
    pays before planning).
+5. The floor: the rollout's floating-point work (``torch.utils.flop_counter``; nearly all of it
+   convolution) against a 1-thread SGEMM's rate on this core, i.e. the least time float32
+   convolutions can take here, next to the ≤ eager/2 that the 2× target asks for.
 
 Other jobs share the cores, so the candidates are timed in alternation: each round times
 every candidate of a cell once (median of ``--repeats`` calls), ratios are taken within a
@@ -231,6 +234,36 @@ def bench_startup(checkpoint: str, backend: str) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+def sgemm_gflops(n: int = 1024, repeats: int = 5) -> float:
+    """One thread's float32 matrix-multiply rate (best of `repeats`, CPU time): the peak the
+    convolutions are held to."""
+    torch.set_num_threads(1)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = min(_cpu_seconds(lambda: a @ b) for _ in range(repeats))
+    return 2 * n ** 3 / best / 1e9
+
+
+def _cpu_seconds(fn: Callable[[], object]) -> float:
+    c0 = time.process_time()
+    fn()
+    return time.process_time() - c0
+
+
+def rollout_flops(net: CDNA, m: int) -> tuple[float, float]:
+    """(all, convolution) GFLOP of one rollout at M=m, H=HORIZON."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    cfg = net.config
+    images = torch.rand(CONTEXT_FRAMES, 3, cfg.image_size, cfg.image_size)
+    states, actions = torch.randn(CONTEXT_FRAMES, cfg.state_dim), torch.rand(m, HORIZON, cfg.action_dim) * 2 - 1
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        FlowRollout(net.eval(), apply_cdna_shifted)(images, states, actions)
+    counts = counter.get_flop_counts()["Global"]
+    conv = sum(v for k, v in counts.items() if "convolution" in str(k))
+    return counter.get_total_flops() / 1e9, conv / 1e9
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", default="default")
@@ -273,6 +306,19 @@ def main() -> None:
         training = bench_training(chosen, [int(b) for b in args.train_batches.split(",")], args.seq_len,
                                   args.train_threads, args.rounds, max(1, args.repeats - 1))
 
+    floor = {}
+    if inference:
+        peak = sgemm_gflops()
+        print(f"floor (1 thread): SGEMM 1024² {peak:.0f} GFLOP/s", flush=True)
+        for width, net in nets.items():
+            total, conv = rollout_flops(net, 20)
+            eager_cpu = statistics.median(next(r["cpu_ms"] for r in inference if r["threads"] == 1 and r["width"] == width
+                                               and r["M"] == 20 and r["backend"] == "eager")) if 1 in threads else None
+            floor[width] = {"gflop": total, "conv_gflop": conv, "sgemm_gflops": peak, "conv_floor_ms": 1e3 * conv / peak}
+            need = f"; 2× eager needs ≤ {eager_cpu / 2:.0f} ms" if eager_cpu else ""
+            print(f"  width={width} M=20: {total:.2f} GFLOP a rollout, {conv:.2f} of it convolution: ≥ "
+                  f"{1e3 * conv / peak:.0f} ms of CPU at the SGEMM rate{need}", flush=True)
+
     print(f"\ntargets (load average now {os.getloadavg()[0]:.2f}):")
     if inference:
         shipped, half = list(nets)
@@ -293,7 +339,7 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"torch": torch.__version__, "cores": os.cpu_count(), "inference": inference, "naive": naive,
-                       "startup_s": startup, "training": training}, f, indent=2)
+                       "startup_s": startup, "training": training, "floor": floor}, f, indent=2)
 
 
 if __name__ == "__main__":
