@@ -497,3 +497,27 @@ def test_a_resumed_fine_tune_keeps_its_init_in_config_json(tmp_path, train_set, 
     train(tuned, CONFIG, settings(steps=4), train_set, val_set, resume=True, progress=False)
     recorded = json.loads((tuned / "config.json").read_text())["train"]
     assert recorded["init_from"] == init and recorded["steps"] == 4
+
+
+def test_init_a_dna_run_from_a_cdna_copies_the_trunk_and_starts_the_head_fresh(tmp_path, train_set, val_set):
+    """--transform dna --init CDNA: every trunk weight is the CDNA's, the DNA head is the new
+    run's own initialisation; a config that differs in more than the transform is refused."""
+    from vfmpc.model.cdna import transfer_trunk
+
+    base = tmp_path / "base"
+    train(base, CONFIG, settings(steps=2), train_set, val_set, progress=False)
+    trained, _ = load_model(base / "model.pt")
+    dna = CDNAConfig(image_size=SIZE, width=0.25, transform="dna")
+    fresh = CDNA(dna).state_dict()
+    state = transfer_trunk(trained.state_dict(), CONFIG, dna, fresh)
+    trunk = [k for k in fresh if not k.startswith("flow_head.")]
+    assert trunk and all(torch.equal(state[k], trained.state_dict()[k]) for k in trunk)
+    assert all(torch.equal(state[k], fresh[k]) for k in ("flow_head.weight", "flow_head.bias"))
+    train(tmp_path / "dna", dna, settings(steps=1, init_from=str(base / "model.pt")), train_set, val_set,
+          progress=False)
+    assert load_model(tmp_path / "dna" / "model.pt")[0].config.transform == "dna"
+    with pytest.raises(ValueError, match="only transform and num_masks"):
+        transfer_trunk(trained.state_dict(), CONFIG, CDNAConfig(image_size=SIZE, width=0.5, transform="dna"), fresh)
+    with pytest.raises(CheckpointError, match="init_from"):
+        train(tmp_path / "bad", CDNAConfig(image_size=SIZE, width=0.5, transform="dna"),
+              settings(steps=1, init_from=str(base / "model.pt")), train_set, val_set, progress=False)

@@ -447,5 +447,27 @@ def split_masks(state: dict[str, Tensor], config: CDNAConfig, num_masks: int,
     return out
 
 
+def transfer_trunk(state: dict[str, Tensor], config: CDNAConfig, target: CDNAConfig,
+                   target_state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The weights of a model of ``target`` config whose conv-LSTM trunk (every layer but the
+    transform heads) is the trained ``state``'s, and whose heads are ``target_state``'s (its
+    fresh initialisation): a DNA model started from a trained CDNA's image features, so that
+    training only has to learn the per-pixel kernels on top of them. The two configs may differ
+    only in ``transform`` and ``num_masks``."""
+    if dataclasses.replace(config, transform=target.transform, num_masks=target.num_masks) != target:
+        raise ValueError(f"init: only transform and num_masks may differ to copy a trunk; "
+                         f"trained {config.to_dict()}, this run {target.to_dict()}")
+    heads = ("kernel_head.", "mask_head.", "flow_head.")
+    out = {}
+    for key, value in target_state.items():
+        if key.startswith(heads):
+            out[key] = value
+        elif key not in state or state[key].shape != value.shape:
+            raise ValueError(f"init: the trained weights have no {key} {tuple(value.shape)} to copy")
+        else:
+            out[key] = state[key]
+    return out
+
+
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())

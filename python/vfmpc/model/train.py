@@ -39,7 +39,7 @@ from vfmpc.data.dataset import IMAGE_SCALE
 from vfmpc.errors import InputError, InputNotFoundError, user_input
 from vfmpc.files import atomic_write, write_json_atomic
 from vfmpc.model.cdna import (CDNA, CDNAConfig, CONTEXT_FRAMES, GroundTruthChooser, count_parameters,
-                              ground_truth_count, split_masks)
+                              ground_truth_count, split_masks, transfer_trunk)
 from vfmpc.model.backends import CPU_KERNEL_CONFIGS
 from vfmpc.model.checkpoint import (
     FORMAT,
@@ -460,6 +460,13 @@ def setup_run(
             gen = torch.Generator().manual_seed(derived_seed(settings.seed, 3))
             init = {**init, "config": config,
                     "model": split_masks(init["model"], trained, config.num_masks, gen)}
+        elif trained.transform != config.transform:
+            # another transform (a DNA from a CDNA's features): the trunk is copied, the heads start fresh
+            try:
+                init = {**init, "config": config,
+                        "model": transfer_trunk(init["model"], trained, config, model.state_dict())}
+            except ValueError as err:
+                raise CheckpointError(f"init_from: {init_path}: {err}") from None
         _check_model_config(init, config, f"init_from: {init_path}")
         load_model_state(model, init["model"], init_path)  # copies into the tensors on `dev`
     if resume:
@@ -709,7 +716,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--init", default=None, metavar="CHECKPOINT",
                         help="start a new run from these weights (a path or 'default'): fine-tuning with a "
-                        "fresh optimiser from step 0; the model flags must match them")
+                        "fresh optimiser from step 0; the model flags must match them, except that "
+                        "--transform dna from a CDNA copies its conv-LSTM trunk and starts the DNA head fresh")
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial weights, data order and sampling")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
     parser.add_argument("--ss-k", type=float, default=400.0,
