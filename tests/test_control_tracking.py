@@ -45,7 +45,8 @@ def _draw_object(canvas: np.ndarray, parts: list[np.ndarray], colour: tuple[int,
 
 
 def _scene(centre: np.ndarray, angle: float, shape: str = "box", colour=(200, 60, 60),
-           distractor: np.ndarray | None = None, band: float | None = None) -> np.ndarray:
+           distractor: np.ndarray | None = None, band: float | None = None, zoom: float = 1.0,
+           squash: float = 1.0) -> np.ndarray:
     canvas = np.full((SIZE * SUPER, SIZE * SUPER, 3), BACKGROUND, np.uint8)
     if distractor is not None:  # a box of the same colour
         _draw_object(canvas, [_box(distractor, (14.0, 10.0), 0.3)], colour)
@@ -56,17 +57,20 @@ def _scene(centre: np.ndarray, angle: float, shape: str = "box", colour=(200, 60
         rot = np.array([[c, s], [-s, c]])
         parts = [_box(centre + np.array([0.0, 14.0]) @ rot, (26.0, 6.0), angle),
                  _box(centre + np.array([-20.0, 0.0]) @ rot, (6.0, 20.0), angle)]
+    # Nearer the camera: larger; seen obliquely: the table's depth foreshortened by ``squash``.
+    parts = [centre + zoom * (part - centre) * [1.0, squash] for part in parts]
     _draw_object(canvas, parts, colour)
     if band is not None:  # the pusher rod: a vertical band from the top of the image
         cv2.rectangle(canvas, (int((band - 6) * SUPER), 0), (int((band + 6) * SUPER), int(200 * SUPER)), ROD, -1)
     return _to_frame(canvas)
 
 
-def _moved(point: np.ndarray, centre0: np.ndarray, centre: np.ndarray, angle: float) -> np.ndarray:
+def _moved(point: np.ndarray, centre0: np.ndarray, centre: np.ndarray, angle: float, zoom: float = 1.0) -> np.ndarray:
     """Where a point fixed to the object goes ((x, y) at SIZE) when the object's centre
-    moves from centre0 to centre and it turns by ``angle`` (image rotation)."""
+    moves from centre0 to centre, it turns by ``angle`` (image rotation) and is seen ``zoom``
+    times larger."""
     c, s = np.cos(angle), np.sin(angle)
-    return (point - centre0) @ np.array([[c, s], [-s, c]]) + centre
+    return zoom * (point - centre0) @ np.array([[c, s], [-s, c]]) + centre
 
 
 def _task_pixels(xy: np.ndarray) -> np.ndarray:
@@ -100,6 +104,24 @@ def test_a_turning_L_is_followed():
         truth.append(_moved(point, centre0, centre, angle))
     errors = _run(frames, truth)
     assert errors.max() < 0.2, errors
+
+
+@pytest.mark.parametrize("squash", [1.0, 0.7])
+def test_a_face_that_keeps_turning_as_it_nears_the_camera_is_followed(squash):
+    """A long one-way push: an L turns 6 degrees a step for 15 steps (1.6 rad) and grows by
+    1.2 % a step (18 %) as it is pushed towards the camera, seen from above or obliquely (its
+    depth foreshortened by ``squash``). A fit of the first frame's size slid the point near
+    an arm's end 1.3-1.8 px off; the face's size is followed."""
+    centre0 = np.array([128.0, 110.0])
+    body = np.array([20.0, 10.0 / squash])  # on the L's long arm, in the face's own plane
+    frames, truth = [], []
+    for t in range(16):
+        angle, centre, zoom = np.radians(6.0 * t), centre0 + t * np.array([1.5, 2.5]), 1.0 + 0.012 * t
+        frames.append(_scene(centre, angle, shape="L", colour=(220, 180, 30), zoom=zoom, squash=squash))
+        c, s = np.cos(angle), np.sin(angle)
+        truth.append(centre + zoom * (body @ np.array([[c, s], [-s, c]])) * [1.0, squash])
+    errors = _run(frames, truth)
+    assert errors.max() < 0.8, errors
 
 
 def test_the_point_is_recovered_after_a_band_hides_it():

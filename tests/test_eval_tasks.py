@@ -223,7 +223,8 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
         assert (tmp_path / f"{name}.json").read_text() == (TASKS_DIR / f"{name}.json").read_text()
 
 
-@pytest.mark.parametrize("name", ["track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune"])
+@pytest.mark.parametrize("name", ["track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune",
+                                  "track_turn_tune", "track_turn"])
 def test_tracking_suites_start_as_the_generator_draws_them(name):
     """The first tasks (push, hide, sweep: a ground-truth servo push checks that the rod hides
     the point) drawn again equal the committed ones (the whole suites: ``python -m
@@ -299,6 +300,41 @@ def test_the_track_early_suite_brings_the_rod_over_the_point_in_the_first_steps(
     for task in suite.tasks[:4]:  # (the first four: a servo push each)
         count, _, first = _servo_hides(env, task.to_dict())
         assert count >= 1 and first <= EARLY_STEPS, (task.name, first)
+
+
+def test_the_turning_suites_hold_long_one_way_pushes_that_turn_every_kind_of_object(env):
+    """``track_turn_tune`` and ``track_turn``: 24 tasks each, boxes of many aspects, L, T and
+    cylinders, every colour class and camera, points near the centre, off it and near an
+    edge, single objects and clutter; the check pushes (``StraightPush``) turn the target
+    more than a radian; the two suites and ``track`` share no scene."""
+    import colorsys
+
+    from vfmpc.eval.make_suites import ROD_RGB, TABLE_RGB, TURN_CHECK_SEEDS, TURN_MIN, WALL_RGB, straight_turns
+
+    scenes = []
+    for name in ("track_turn_tune", "track_turn"):
+        suite = load_tasks(name)
+        assert len(suite.tasks) == 24 and suite.image_size == 64
+        assert {t.objects[0]["shape"] for t in suite.tasks} == {"box", "cylinder", "L", "T"}
+        assert {t.robot for t in suite.tasks} == set(range(10))
+        assert {t.name.split("_", 2)[2] for t in suite.tasks} == {"centre", "off_centre", "edge"}
+        assert {len(t.objects) == 1 for t in suite.tasks} == {True, False}
+        aspects = [max(o["size"][:2]) / min(o["size"][:2]) for o in (t.objects[0] for t in suite.tasks)
+                   if o["shape"] == "box"]
+        assert min(aspects) < 1.5 and max(aspects) > 2.0
+        rgb = [np.asarray(t.objects[0]["rgba"][:3]) for t in suite.tasks]
+        hsv = [colorsys.rgb_to_hsv(*c) for c in rgb]
+        assert sum(v >= 0.8 and s >= 0.55 for _, s, v in hsv) >= 3  # bright
+        assert sum(v <= 0.3 for _, _, v in hsv) >= 3  # dark
+        assert sum(min(np.abs(c - b).max() for b in (TABLE_RGB, WALL_RGB)) <= 0.1 for c in rgb) >= 3  # low contrast
+        assert sum(np.abs(c - ROD_RGB).max() <= 0.07 or c.min() >= 0.6 for c in rgb) >= 3  # pale
+        for task in suite.tasks[:2]:  # (the first two: two pushes each)
+            for seed in TURN_CHECK_SEEDS:
+                turned, inside = straight_turns(env, task.to_dict(), seed)
+                assert turned > TURN_MIN and inside, (name, task.name, seed, turned)
+        scenes.append({json.dumps(t.objects, sort_keys=True) for t in suite.tasks})
+    track = {json.dumps(t.objects, sort_keys=True) for t in load_tasks("track").tasks}
+    assert not scenes[0] & scenes[1] and not (scenes[0] | scenes[1]) & track
 
 
 def test_tracking_suites_cover_what_a_scene_holds(env):

@@ -42,6 +42,34 @@ def test_bad_push_methods():
         parse_pushes("random,random")
 
 
+def test_the_straight_push_holds_one_action_that_drives_into_the_object_and_turns_it(env):
+    """``straight``: one constant action per episode, drawn from the episode's seed, aimed
+    beside the target's centre; on ``track_turn_tune`` it turns the target."""
+    from vfmpc.control import StraightPush
+
+    task = load_tasks("track_turn_tune").tasks[0]
+    actions = {}
+    for seed in (3, 3, 4):
+        obs, _ = env.reset(seed=task.seed, options={"scene": task.scene()})
+        start, goals = task.resolve(env, 64)
+        push = StraightPush(0, seed=seed)
+        push.reset(env, obs, start, goals)
+        yaw = env.object_pose(0)[2]
+        steps = [push.act(env, obs) for _ in range(3)]
+        assert all(np.array_equal(a, steps[0]) for a in steps)
+        for _ in range(task.steps):
+            obs, *_ = env.step(push.act(env, obs))
+        actions.setdefault(seed, []).append(steps[0])
+        assert abs(np.angle(np.exp(1j * (env.object_pose(0)[2] - yaw)))) > 0.3, seed
+    assert np.array_equal(*actions[3]) and not np.array_equal(actions[3][0], actions[4][0])
+    assert 0.35 <= np.linalg.norm(actions[4][0]) <= 0.6
+    with pytest.raises(ValueError, match="speed"):
+        StraightPush(0, speed=(0.5, 2.0))
+    with pytest.raises(ValueError, match="obj"):
+        StraightPush(-1)
+    assert parse_pushes("straight,servo") == ["straight", "servo"]
+
+
 def _suite(names: list[str]) -> TaskSuite:
     full = load_tasks("track_tune")
     return TaskSuite("track_tune", full.image_size, tuple(t for t in full.tasks if t.name in names), full.description)

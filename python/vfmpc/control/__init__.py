@@ -5,6 +5,7 @@ from vfmpc.control.baselines import (
     OracleMPC,
     RandomPolicy,
     Servo,
+    StraightPush,
     pixel_to_plane,
     simulated_pixels,
 )
@@ -34,6 +35,7 @@ __all__ = [
     "PlanRecord",
     "RandomPolicy",
     "Servo",
+    "StraightPush",
     "VisualMPC",
     "VisualMPCOptions",
     "ground_truth_pixels",

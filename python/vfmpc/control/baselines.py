@@ -7,6 +7,9 @@
 - ``OracleMPC``: the visual-MPC CEM schedule with the true simulator (state cloned per sample)
   as the model, scored by the true final pixel distance: the upper bound of planning with H=3.
 - ``DoNothing``: the "initial pixel position" row of Table I.
+- ``StraightPush``: one constant action for the whole episode, aimed past the centre of the
+  designated object so that the pusher drives into it and keeps turning it (a long one-way
+  push; the tracking benchmark's ``straight``).
 
 As in the paper, the two servoing baselines use the first designated pixel only. Only these
 calibrated baselines use the camera model; visual MPC never does.
@@ -21,7 +24,8 @@ import numpy as np
 from vfmpc.control.controller import CEMController, CEMSchedule, Controller
 from vfmpc.control.tracking import DesignatedPoint, ground_truth_pixels
 
-__all__ = ["RandomPolicy", "MoveToGoal", "Servo", "OracleMPC", "DoNothing", "pixel_to_plane", "simulated_pixels"]
+__all__ = ["RandomPolicy", "MoveToGoal", "Servo", "OracleMPC", "DoNothing", "StraightPush", "pixel_to_plane",
+           "simulated_pixels"]
 
 
 def simulated_pixels(env: Any, points: Sequence[DesignatedPoint], image_size: int,
@@ -89,6 +93,52 @@ class RandomPolicy(Controller):
 
     def _act(self, env: Any, obs: dict) -> np.ndarray:
         return self._rng.uniform(-1.0, 1.0, _action_dim(env)).astype(np.float32)
+
+
+class StraightPush(Controller):
+    """One constant action, drawn from ``seed`` at ``reset``: from the pusher's start towards
+    a point ``offset`` metres (either side, its size drawn) beside the centre of the first
+    designated point's object, at ``speed`` (action norm, drawn). The pusher drives into the
+    object off its centre and keeps turning it for the whole episode; it never looks at the
+    pixels or the goals."""
+
+    name = "straight"
+
+    def __init__(self, obj: int = 0, seed: int = 0, offset: tuple[float, float] = (0.004, 0.012),
+                 speed: tuple[float, float] = (0.35, 0.6)):
+        super().__init__()
+        if isinstance(obj, bool) or not isinstance(obj, (int, np.integer)) or obj < 0:
+            raise ValueError(f"obj: expected an object index >= 0, got {obj!r}")
+        for label, (lo, hi) in (("offset", offset), ("speed", speed)):
+            if not (np.isfinite(lo) and np.isfinite(hi) and 0 <= lo <= hi):
+                raise ValueError(f"{label}: expected 0 <= low <= high, got {(lo, hi)!r}")
+        if speed[1] > 1.0:
+            raise ValueError(f"speed: expected an action norm <= 1, got {speed!r}")
+        self.obj = int(obj)
+        self.seed = int(seed)
+        self.offset = (float(offset[0]), float(offset[1]))
+        self.speed = (float(speed[0]), float(speed[1]))
+        self.action = np.zeros(2, np.float32)
+
+    def reset(self, env, obs, pixels, goals, tracker=None) -> None:
+        super().reset(env, obs, pixels, goals, tracker)
+        rng = np.random.default_rng(self.seed)
+        centre = np.asarray(self.env.object_pose(self.obj)[:2], np.float64)
+        start = np.asarray(self.env.pusher_xy, np.float64)
+        towards = centre - start
+        distance = float(np.linalg.norm(towards))
+        if distance < 1e-9:
+            raise ValueError("obj: the pusher starts at the object's centre; no direction to push in")
+        normal = np.array([-towards[1], towards[0]]) / distance
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        aim = centre + side * rng.uniform(*self.offset) * normal
+        direction = (aim - start) / np.linalg.norm(aim - start)
+        self.action = (rng.uniform(*self.speed) * direction).astype(np.float32)
+
+    def _act(self, env: Any, obs: dict) -> np.ndarray:
+        action = np.zeros(_action_dim(env), np.float32)
+        action[:2] = self.action
+        return action
 
 
 class MoveToGoal(Controller):

@@ -151,6 +151,8 @@ _REFINE_GAIN = 0.002  # agreement an affine refinement must add to replace the r
 _REFINE_MOVE = 0.5  # task px it may move a point at most
 _LEARN_TURN = 8.0  # degrees a face must have turned before its foreshortening is read off
 _LEARN_SCORE = 0.8  # agreement of an affine fit that the foreshortening is learnt from
+_ZOOM_STEP = 0.05  # largest change of a face's zoom per update (a face nearing the camera grows ~3 %)
+_ZOOM_RANGE = (0.6, 1.6)  # zooms taken as real
 _PALETTE_BIN = 8  # RGB levels per palette bin
 # The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
 # appearance, the one thing in the scene the tracker may know beforehand.
@@ -282,6 +284,7 @@ class _Face:
     step: np.ndarray = field(default_factory=lambda: _IDENTITY.copy())  # the last step's motion
     shape: np.ndarray = field(default_factory=lambda: np.eye(2))  # foreshortening J, learnt
     shapes: list = field(default_factory=list)  # its estimates so far
+    zoom: float = 1.0  # how much larger the face is seen now than at first (learnt, see _refine)
 
 
 class FlowTracker:
@@ -542,7 +545,9 @@ class FlowTracker:
                 # The match itself competes when its registration fails: as the rod arrives
                 # over a small face, the little that is seen of it beside the rod gives ECC
                 # too little to converge on, while the match still finds the face's outline.
-                refined = matched
+                # It keeps the turn and size of the last estimate: repeated step after step,
+                # the predicted turn would run on after the face has stopped turning.
+                refined = self._relinear(face, matched, face.warp)
             if refined is None or abs(_angle(_compose(refined, _inverse(face.warp))[:, :2])) > self.max_turn:
                 continue
             jump = min(np.abs(_apply(refined - guess, anchors)).max() for guess in (predicted, face.warp)) / self.scale
@@ -579,6 +584,13 @@ class FlowTracker:
         if not (0.5 <= singular.min() and singular.max() <= 2.0 and 0.8 <= singular.prod() <= 1.25):
             return rigid
         agreement = self._agreement(face, channel, known, refined, lo)
+        if agreement >= _LEARN_SCORE and agreement > score - _REFINE_GAIN:
+            # The face's size follows the affine fits that agree as well as the rigid one: a
+            # face pushed towards the camera grows, and a rigid fit of the first frame's size
+            # slides a point off its centre by as much.
+            zoom = float(np.sqrt(np.linalg.det(refined[:, :2])))
+            zoom = float(np.clip(zoom, face.zoom * (1 - _ZOOM_STEP), face.zoom * (1 + _ZOOM_STEP)))
+            face.zoom = float(np.clip(zoom, *_ZOOM_RANGE))
         if self.learn_shape and agreement >= _LEARN_SCORE and agreement > score:
             estimate = _foreshortening(refined[:, :2], _LEARN_TURN)
             if estimate is not None:
@@ -618,6 +630,14 @@ class FlowTracker:
         seen_face = visible & inside
         face_agreement = float(agree[seen_face].mean()) if seen_face.sum() >= _FACE_SEEN * inside.sum() else None
         return score, float(agree[ring].mean()) if ring.any() else 1.0, face_agreement
+
+    @staticmethod
+    def _relinear(face: _Face, warp: np.ndarray, like: np.ndarray) -> np.ndarray:
+        """``warp``'s placement of the face's centre with the linear part of ``like``."""
+        centre = _apply(warp, face.centre[None])[0]
+        out = np.asarray(like, np.float64).copy()
+        out[:, 2] = centre - out[:, :2] @ face.centre
+        return out
 
     def _turned(self, face: _Face, warp: np.ndarray, degrees: float) -> np.ndarray:
         """``warp`` followed by a turn of the face by ``degrees`` about its centre (in its
@@ -661,9 +681,11 @@ class FlowTracker:
         local = self._local(face, start, lo)
         template, support = face.template, face.support
         into_t = into_r = None
-        if rectify and np.abs(face.shape - np.eye(2)).max() > 1e-6:
+        if rectify and (np.abs(face.shape - np.eye(2)).max() > 1e-6 or abs(face.zoom - 1.0) > 1e-6):
+            # The template is grown by the face's zoom, so that the motion left in the
+            # rectified plane is a rigid one.
             inverse = np.linalg.inv(face.shape)
-            into_t, into_r = self._canvas(inverse, template.shape), self._canvas(inverse, channel.shape)
+            into_t, into_r = self._canvas(face.zoom * inverse, template.shape), self._canvas(inverse, channel.shape)
             size_t, size_r = self._canvas_size(into_t, template.shape), self._canvas_size(into_r, channel.shape)
             template = cv2.warpAffine(template, into_t, size_t, flags=cv2.INTER_LINEAR)
             support = cv2.warpAffine(support, into_t, size_t, flags=cv2.INTER_NEAREST)

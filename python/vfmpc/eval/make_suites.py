@@ -75,7 +75,9 @@ SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017, "mixed": 9017, "mi
                # The tracking suites' seeds were taken before the mixed ones; their generator differs.
                "track": 9017, "track_tune": 11017,
                # Seeds neither tracking suite nor the third check draw (13017) used.
-               "track_occlude_tune": 15017, "track_arrive_tune": 17017, "track_early_tune": 19017}
+               "track_occlude_tune": 15017, "track_arrive_tune": 17017, "track_early_tune": 19017,
+               # (21017 drew the stress variants of the early-arrival work)
+               "track_turn_tune": 23017, "track_turn": 25017}
 # Suites built by _push_task (the others by _rotate_task or, the tracking suites, their own),
 # and those of them with mixed objects.
 PUSH_SUITES = ("default", "tune", "mixed", "mixed_tune")
@@ -86,7 +88,9 @@ MIXED_DISTRACTORS = (1, 2)
 # Distractor gaps (m) beyond the target's footprint circle and between objects: close enough
 # to be clutter in a 0.36 m bin (the default suites' 0.06 + 0.04 seldom leaves room).
 MIXED_CLEARANCE = (0.02, 0.015)
-TRACK_SUITES = ("track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune")
+TRACK_SUITES = ("track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune",
+                "track_turn_tune", "track_turn")
+TURN_SUITES = ("track_turn_tune", "track_turn")
 TRACK_TASKS = 24
 OCCLUDE_TASKS = 24
 # track_arrive_tune: task i is hide or sweep (i % 2), shape TRACK_SHAPES[(i // 2) % 4], colour
@@ -101,6 +105,14 @@ EARLY_COLOURS = ("bright", "dark", "pale", "grey", "low_contrast", "pale")
 EARLY_HIDE_GAP = (0.01, 0.03)  # metres from the object's footprint circle to the pusher (track: 2.5-5 cm)
 EARLY_SWEEP_RUN = (0.03, 0.05)  # metres the sweeping pusher starts before the object (track: 5-8 cm)
 EARLY_STEPS = 3
+# track_turn(_tune): task i has shape TURN_SHAPES[i % 8], colour class TURN_COLOURS[(i // 2) % 5],
+# point kind TURN_POINTS[i % 3] and distractors on odd i only; robot i % 10.
+TURN_SHAPES = ("box", "L", "T", "box", "cylinder", "T", "L", "box")
+TURN_COLOURS = ("bright", "dark", "grey", "low_contrast", "pale")
+TURN_POINTS = ("centre", "off_centre", "edge")
+TURN_MIN = 1.0  # radians the target must turn under each check push
+TURN_CHECK_SEEDS = (0, 1)  # StraightPush seeds of the check pushes (track-eval draws its own)
+TURN_GAP = (0.01, 0.04)  # metres from the object's footprint circle to the pusher
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 
 
@@ -616,6 +628,100 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         return task
 
 
+def straight_turns(env: Any, task: dict[str, Any], seed: int) -> tuple[float, bool]:
+    """Push ``task`` with ``StraightPush(seed)`` (no rendering): (radians the target turned,
+    accumulated step by step; every designated point stayed inside the image)."""
+    from vfmpc.control import StraightPush
+    from vfmpc.eval.tasks import parse_tasks
+
+    parsed = parse_tasks({"image_size": IMAGE_SIZE, "tasks": [task]}).tasks[0]
+    obs, _ = env.reset(seed=parsed.seed, options={"scene": parsed.scene()})
+    start, goals = parsed.resolve(env, IMAGE_SIZE)
+    push = StraightPush(parsed.designated[0].object, seed=seed)
+    push.reset(env, obs, start, goals)
+    yaw = env.object_pose(0)[2]
+    turned, inside = 0.0, True
+    for _ in range(parsed.steps):
+        env.advance(push.act(env, obs))
+        now = env.object_pose(0)[2]
+        turned += math.remainder(now - yaw, 2 * math.pi)
+        yaw = now
+        for p in parsed.designated:
+            pixel = env.project(env.body_point(p.object, p.local)[None])[0]
+            inside &= bool(np.all(pixel >= 1) and np.all(pixel <= IMAGE_SIZE - 2))
+    return abs(turned), inside
+
+
+def _turn_point(rng: np.random.Generator, shape: str, size: list[float], kind: str) -> list[float]:
+    """A top-face point: near the centre (a cylinder's within 2 mm, whose turn is unseen; a
+    box's within 8 mm; an L's or T's the deepest inside of 200 drawn), anywhere 5 mm inside,
+    or 3-6 mm inside an edge."""
+    if kind == "edge" and shape != "cylinder":
+        return _designated_point(rng, shape, size, near_edge=True)
+    if kind == "off_centre" and shape != "cylinder":
+        return _designated_point(rng, shape, size, near_edge=False)
+    if shape in ("L", "T"):
+        extent = max(size[0], size[1])
+        drawn = rng.uniform(-extent, extent, (200, 2))
+        point = max(drawn, key=lambda p: edge_distance(shape, size, p))
+        return [round(float(v), 4) for v in point]
+    reach = 0.002 if shape == "cylinder" else 0.008
+    while True:
+        point = rng.uniform(-reach, reach, 2)
+        if np.linalg.norm(point) <= reach and edge_distance(shape, size, point) >= min(0.004, size[0] / 2):
+            return [round(float(v), 4) for v in point]
+
+
+def _turn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
+    """Task ``index`` of ``track_turn`` or ``track_turn_tune`` (see the module docstring)."""
+    from vfmpc.sim import objects as lib
+    from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
+
+    shape = TURN_SHAPES[index % len(TURN_SHAPES)]
+    colour_class = TURN_COLOURS[(index // 2) % len(TURN_COLOURS)]
+    point_kind = "centre" if shape == "cylinder" else TURN_POINTS[index % len(TURN_POINTS)]
+    while True:
+        size = _size(rng, shape, elongated=False)
+        rgb = _colour(rng, colour_class)
+        half = lib.footprint_half_extents(shape, np.asarray(size))
+        radius = lib.footprint_radius(shape, np.asarray(size))
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        pos = rng.uniform(-0.06, 0.06, 2)
+        angle = float(rng.uniform(-math.pi, math.pi))  # where the pusher starts, seen from the object
+        pusher = pos + (radius + rng.uniform(*TURN_GAP)) * np.array([math.cos(angle), math.sin(angle)])
+        if np.any(np.abs(pusher) > PUSHER_LIMIT) or _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + 0.006:
+            continue
+        target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.3)),
+                                   float(rng.uniform(0.4, 1.0)))
+        objects = [_object_dict(target, pos, yaw)]
+        if index % 2 == 1:
+            direction = (pos - pusher) / np.linalg.norm(pos - pusher)
+            objects += _distractors(rng, rgb, pos, radius, direction, pusher)
+        scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
+        try:
+            env.reset(seed=index, options={"scene": scene})
+        except ValueError:  # an object outside the bin
+            continue
+        if not _unoccluded(env, scene, index):
+            continue
+        designated = [{"object": 0, "local": _turn_point(rng, shape, size, point_kind)}]
+        if any(hidden(env, designated)):
+            continue
+        point = env.body_point(0, designated[0]["local"])
+        start = env.project(point[None])[0]
+        direction = (pos - pusher) / np.linalg.norm(pos - pusher)
+        _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(4.0, 8.0)))
+        if np.any(start < 2) or np.any(start > IMAGE_SIZE - 3) \
+                or np.any(start + offset < 2) or np.any(start + offset > IMAGE_SIZE - 3):
+            continue
+        task = {"name": f"turn{index:02d}_{shape}_{point_kind}", "seed": index, "robot": index % 10, "steps": STEPS,
+                "pusher": scene["pusher"], "objects": objects, "designated": designated,
+                "goals": [{"offset_px": [round(float(v), 3) for v in offset]}]}
+        checks = [straight_turns(env, task, seed) for seed in TURN_CHECK_SEEDS]
+        if all(turned > TURN_MIN and inside for turned, inside in checks):
+            return task
+
+
 DESCRIPTIONS = {
     "default": "10 pushes of novel objects, designated pixel 4-6 px from its goal at 64x64, "
     "pusher 5-8 cm behind the object w.r.t. the goal direction (within 40 deg); "
@@ -641,6 +747,12 @@ DESCRIPTIONS = {
     "over the point early (report on 'track'): hide and sweep pushes starting near the object, the rod over "
     "the point within the servo's first 3 steps; every shape, camera and colour class, pale ones twice as "
     "often; generated by python -m vfmpc.eval.make_suites",
+    "track_turn": "24 tracking tasks of long one-way pushes that turn the object more than a radian "
+    "(vfmpc track-eval --pushes straight): boxes of many aspects, L, T, cylinders; every colour class and "
+    "camera; points near the centre, off it and near an edge; single objects and clutter; "
+    "generated by python -m vfmpc.eval.make_suites",
+    "track_turn_tune": "24 tracking tasks drawn like 'track_turn' from another seed, for choosing tracker "
+    "settings (report on 'track_turn'); generated by python -m vfmpc.eval.make_suites",
     "track_occlude_tune": "24 tracking tasks for choosing tracker settings against the pusher rod "
     "(report on 'track'): hide and sweep pushes of pale targets (the near-white rod's colours) with "
     "a same-coloured distractor beside; generated by python -m vfmpc.eval.make_suites",
@@ -657,6 +769,8 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
     try:
         if name in PUSH_SUITES:
             tasks = [_push_task(env, rng, i, mixed=name in MIXED_SUITES) for i in range(count)]
+        elif name in TURN_SUITES:
+            tasks = [_turn_task(env, rng, i) for i in range(count)]
         elif name in TRACK_SUITES:
             tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune",
                                  arrive=name == "track_arrive_tune", early=name == "track_early_tune")

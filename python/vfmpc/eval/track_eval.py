@@ -3,7 +3,9 @@ designated pixels is from the simulator's ground truth along pushes, no model ne
 
 Every (task, push method, repeat) episode is pushed once, by a controller that never looks
 at the trackers (``servo`` follows the ground truth, ``random`` draws actions, ``oracle_mpc``
-plans with the simulator, ``still`` does nothing: the static-drift test), and its camera
+plans with the simulator, ``straight`` holds one constant action drawn per episode that drives
+the pusher into the object off its centre and keeps turning it, ``still`` does nothing: the
+static-drift test), and its camera
 frames are recorded at every resolution a tracker asks for. Every tracker then replays the
 same frames from the same first-frame pixels, so trackers are compared on identical input.
 ``servo`` and ``still`` are deterministic: they are recorded once whatever ``--repeats``.
@@ -39,7 +41,8 @@ from vfmpc.files import read_resume_rows
 __all__ = ["PUSHES", "LOST_PX", "TrackerSpec", "Recording", "parse_trackers", "record_push",
            "replay", "summarize", "format_table", "track_eval", "add_arguments", "run"]
 
-PUSHES = ("servo", "random", "oracle_mpc", "still")
+# (new kinds go last: a push's seed depends on its index)
+PUSHES = ("servo", "random", "oracle_mpc", "still", "straight")
 DETERMINISTIC_PUSHES = ("servo", "still")
 LOST_PX = 3.0  # a step with a larger error has lost the point
 AFTER_HIDDEN_STEPS = 3  # "after hiding": the steps in which a hidden point is seen again, and two more
@@ -135,13 +138,13 @@ class Recording:
 
 
 def push_seed(seed: int, task_index: int, repeat: int, push: str) -> int:
-    """The seed of one push (a random or an oracle_mpc episode), from the benchmark's seed."""
+    """The seed of one push (a random, oracle_mpc or straight episode), from the benchmark's seed."""
     parts = [seed, task_index, repeat, PUSHES.index(push)]
     return int(np.random.SeedSequence(parts).generate_state(1)[0])
 
 
 def _pusher(push: str, task: Task, seed: int) -> Any:
-    from vfmpc.control import DoNothing, OracleMPC, OracleTracker, RandomPolicy, Servo
+    from vfmpc.control import DoNothing, OracleMPC, OracleTracker, RandomPolicy, Servo, StraightPush
 
     if push == "servo":
         return Servo(), OracleTracker(task.designated, 64)
@@ -151,6 +154,8 @@ def _pusher(push: str, task: Task, seed: int) -> Any:
         return OracleMPC(task.designated, action_dim=2, seed=seed), None
     if push == "still":
         return DoNothing(), None
+    if push == "straight":
+        return StraightPush(task.designated[0].object, seed=seed), None
     raise ValueError(f"pushes: unknown push method {push!r}")
 
 
@@ -423,7 +428,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"comma-separated trackers ({', '.join(_IMAGE_TRACKERS)}), options in brackets, "
                              "e.g. flow[size=128]")
     parser.add_argument("--pushes", default="servo,random,oracle_mpc",
-                        help=f"comma-separated push methods: {', '.join(PUSHES)} (still: the static-drift test)")
+                        help=f"comma-separated push methods: {', '.join(PUSHES)} (still: the static-drift test; "
+                             "straight: one constant action into the object, turning it)")
     parser.add_argument("--repeats", type=int, default=1, help="episodes per task and push (servo and still: 1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--limit", type=int, default=None, help="only the first N tasks")
