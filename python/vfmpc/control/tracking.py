@@ -38,7 +38,11 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
 4. **Foreshortening.** The camera looks obliquely at the table, so a turn of an object is no
    rotation in the image but J·R·J⁻¹, with J the foreshortening of the table plane. J is
    learnt per face from its affine fits once it has turned (``_foreshortening``); the rigid
-   fits are made in the plane rectified by J⁻¹.
+   fits are made in the plane rectified by J⁻¹. A face pushed towards (or away from) the
+   camera grows (shrinks) by up to 15 % in a long push: its *zoom* follows the affine fits that
+   agree about as well as the rigid one and see the face whole (at most 3 % an update), and the rigid fits are made
+   at it, so a point off the face's centre is not slid off by a fit of the first frame's size.
+   A match that competes unrefined keeps the last estimate's size.
 
 A point on the background (its same-coloured region reaches ``radius`` round it) warns and
 stays where it is; one outside the image raises ``ValueError`` naming it. ``FlowTrackerV1``
@@ -151,7 +155,8 @@ _REFINE_GAIN = 0.002  # agreement an affine refinement must add to replace the r
 _REFINE_MOVE = 0.5  # task px it may move a point at most
 _LEARN_TURN = 8.0  # degrees a face must have turned before its foreshortening is read off
 _LEARN_SCORE = 0.8  # agreement of an affine fit that the foreshortening is learnt from
-_ZOOM_STEP = 0.05  # largest change of a face's zoom per update (a face nearing the camera grows ~3 %)
+_ZOOM_STEP = 0.03  # largest change of a face's zoom per update (a face nearing the camera grows <= 2 %)
+_ZOOM_SEEN = 0.85  # least share of the face and its ring an affine fit must see to teach the zoom
 _ZOOM_RANGE = (0.6, 1.6)  # zooms taken as real
 _PALETTE_BIN = 8  # RGB levels per palette bin
 # The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
@@ -545,9 +550,9 @@ class FlowTracker:
                 # The match itself competes when its registration fails: as the rod arrives
                 # over a small face, the little that is seen of it beside the rod gives ECC
                 # too little to converge on, while the match still finds the face's outline.
-                # It keeps the turn and size of the last estimate: repeated step after step,
-                # the predicted turn would run on after the face has stopped turning.
-                refined = self._relinear(face, matched, face.warp)
+                # It keeps the size of the last estimate: repeated step after step, the
+                # predicted growth would run on after the face has stopped growing.
+                refined = self._resized(face, matched, face.warp)
             if refined is None or abs(_angle(_compose(refined, _inverse(face.warp))[:, :2])) > self.max_turn:
                 continue
             jump = min(np.abs(_apply(refined - guess, anchors)).max() for guess in (predicted, face.warp)) / self.scale
@@ -584,10 +589,12 @@ class FlowTracker:
         if not (0.5 <= singular.min() and singular.max() <= 2.0 and 0.8 <= singular.prod() <= 1.25):
             return rigid
         agreement = self._agreement(face, channel, known, refined, lo)
-        if agreement >= _LEARN_SCORE and agreement > score - _REFINE_GAIN:
+        if agreement >= _LEARN_SCORE and agreement > score - _REFINE_GAIN \
+                and self._seen_share(face, known, refined, lo) >= _ZOOM_SEEN:
             # The face's size follows the affine fits that agree as well as the rigid one: a
             # face pushed towards the camera grows, and a rigid fit of the first frame's size
-            # slides a point off its centre by as much.
+            # slides a point off its centre by as much. Only a face seen whole teaches it:
+            # the rod over a part of it pulls an affine fit's size.
             zoom = float(np.sqrt(np.linalg.det(refined[:, :2])))
             zoom = float(np.clip(zoom, face.zoom * (1 - _ZOOM_STEP), face.zoom * (1 + _ZOOM_STEP)))
             face.zoom = float(np.clip(zoom, *_ZOOM_RANGE))
@@ -601,6 +608,14 @@ class FlowTracker:
         if agreement > score + _REFINE_GAIN and moved <= _REFINE_MOVE * self.scale:
             return refined
         return rigid
+
+    def _seen_share(self, face: _Face, known: np.ndarray, warp: np.ndarray, lo: np.ndarray) -> float:
+        """The share of the template's support that no occluder hides under ``warp``."""
+        h, w = face.template.shape
+        visible = cv2.warpAffine(known.astype(np.uint8), self._local(face, warp, lo), (w, h),
+                                 flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT,
+                                 borderValue=0) > 0
+        return float(visible[face.support > 0].mean())
 
     def _agreement(self, face: _Face, channel: np.ndarray, known: np.ndarray, warp: np.ndarray,
                    lo: np.ndarray, outline: bool = False) -> Any:
@@ -632,10 +647,11 @@ class FlowTracker:
         return score, float(agree[ring].mean()) if ring.any() else 1.0, face_agreement
 
     @staticmethod
-    def _relinear(face: _Face, warp: np.ndarray, like: np.ndarray) -> np.ndarray:
-        """``warp``'s placement of the face's centre with the linear part of ``like``."""
+    def _resized(face: _Face, warp: np.ndarray, like: np.ndarray) -> np.ndarray:
+        """``warp`` scaled about the face's centre to the size (determinant) of ``like``."""
         centre = _apply(warp, face.centre[None])[0]
-        out = np.asarray(like, np.float64).copy()
+        out = np.asarray(warp, np.float64).copy()
+        out[:, :2] *= np.sqrt(abs(np.linalg.det(like[:, :2])) / max(abs(np.linalg.det(warp[:, :2])), 1e-9))
         out[:, 2] = centre - out[:, :2] @ face.centre
         return out
 

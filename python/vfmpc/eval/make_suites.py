@@ -53,6 +53,13 @@ object (hide) or 3-5 cm before it (sweep), and a ground-truth servo push must hi
 within its first three steps; every shape, every camera, the colour classes of
 ``track_arrive_tune`` with pale ones (most near the rod's colour) twice as often, two in three
 points 3-6 mm inside an edge.
+``track_turn_tune`` and ``track_turn`` — 24 tasks each of long one-way pushes that keep turning
+the object (``vfmpc track-eval --pushes straight``), drawn alike from two seeds (choose on
+``track_turn_tune``, report on ``track_turn``): boxes of many aspects, L, T and cylinders, every
+colour class, every camera, points near the centre (a cylinder's within 2 mm: its turn is
+unseen), anywhere inside or near an edge, single objects and clutter; the pusher starts 1-4 cm
+from the object on any side, and two ``StraightPush`` check pushes must both turn the target
+more than a radian and keep the point in the image.
 """
 from __future__ import annotations
 
