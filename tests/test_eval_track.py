@@ -118,6 +118,18 @@ def test_summary_figures():
     assert summary["update_ms"]["mean"] == 15.0 and summary["update_cpu_ms"]["mean"] == 5.5
 
 
+def test_a_point_hidden_to_the_end_has_no_after_figure_and_the_table_says_so():
+    from vfmpc.eval.track_eval import format_table
+
+    records = [{"push": "straight", "errors": [0.1, 0.2, 0.3], "final": 0.3, "hidden": [False, True, True],
+                "moved_px": 2.0, "update_ms": [10.0] * 3, "update_cpu_ms": [5.0] * 3}]
+    summary = summarize({"flow": records}, ["straight"])
+    assert summary["flow"]["straight"]["hidden_steps"] == 2
+    assert not np.isfinite(summary["flow"]["straight"]["after_hidden_error_max"])
+    table = format_table(summary)
+    assert "0.30 / - (2)" in table and "nan" not in table
+
+
 def test_cli_writes_the_table_json_and_gifs(tmp_path, capsys):
     out, gifs = tmp_path / "track.json", tmp_path / "gifs"
     assert main(["track-eval", "--tasks", "track_tune", "--limit", "1", "--trackers", "flow,flow_v1",

@@ -304,6 +304,12 @@ def summarize(episodes: dict[str, list[dict]], pushes: Sequence[str]) -> dict[st
     return out
 
 
+def _px(value: float) -> str:
+    """A table cell of pixels; "-" where there is no step to measure (a point still hidden at the
+    last step has no steps after it is seen again)."""
+    return "-" if not np.isfinite(value) else f"{value:.2f}"
+
+
 def format_table(summary: dict[str, Any], suite: str = "") -> str:
     head = ["tracker", "push", "episodes", "final mean", "median", "p95", "max", "worst step",
             f"lost (>{LOST_PX:g} px)", "hidden / after", "ms/update (cpu)"]
@@ -316,7 +322,7 @@ def format_table(summary: dict[str, Any], suite: str = "") -> str:
             rows.append([
                 label, push, str(m["episodes"]), f"{f['mean']:.3f}", f"{f['median']:.3f}", f"{f['p95']:.3f}",
                 f"{f['max']:.3f}", f"{m['worst_step']:.3f}", f"{m['lost_steps']}/{m['steps']}",
-                (f"{m['hidden_error_max']:.2f} / {m['after_hidden_error_max']:.2f} ({m['hidden_steps']})"
+                (f"{_px(m['hidden_error_max'])} / {_px(m['after_hidden_error_max'])} ({m['hidden_steps']})"
                  if m["hidden_steps"] else "-"),
                 f"{m['update_ms']['mean']:.1f} ({m['update_cpu_ms']['mean']:.1f})",
             ])
