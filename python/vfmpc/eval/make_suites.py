@@ -212,6 +212,16 @@ def _unoccluded(env: Any, scene: dict[str, Any], index: int, size: int = 256) ->
     return visible >= alone
 
 
+def _placed_unoccluded(env: Any, scene: dict[str, Any], index: int) -> bool:
+    """``env`` reset to ``scene`` (seed ``index``), which fits in the bin and whose target the
+    pusher rod does not hide at the start (``_unoccluded``)."""
+    try:
+        env.reset(seed=index, options={"scene": scene})
+    except ValueError:  # an object outside the bin
+        return False
+    return _unoccluded(env, scene, index)
+
+
 def _pixel_offset_along(env: Any, point: np.ndarray, direction: np.ndarray, pixels: float) -> tuple[float, np.ndarray]:
     """World distance along ``direction`` (table plane) that moves ``point``'s pixel by
     ``pixels``, and the resulting pixel offset."""
@@ -597,11 +607,7 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         if occlude and (len(objects) < 2 or objects[1]["rgba"] != objects[0]["rgba"]):
             continue  # the same-coloured distractor did not fit beside the push
         scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
-        try:
-            env.reset(seed=index, options={"scene": scene})
-        except ValueError:  # an object outside the bin
-            continue
-        if not _unoccluded(env, scene, index):
+        if not _placed_unoccluded(env, scene, index):
             continue
         designated = [{"object": 0, "local": [round(float(v), 4) for v in p]} for p in locals_]
         if any(hidden(env, designated)):
@@ -705,11 +711,7 @@ def _turn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]
             direction = (pos - pusher) / np.linalg.norm(pos - pusher)
             objects += _distractors(rng, rgb, pos, radius, direction, pusher)
         scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
-        try:
-            env.reset(seed=index, options={"scene": scene})
-        except ValueError:  # an object outside the bin
-            continue
-        if not _unoccluded(env, scene, index):
+        if not _placed_unoccluded(env, scene, index):
             continue
         designated = [{"object": 0, "local": _turn_point(rng, shape, size, point_kind)}]
         if any(hidden(env, designated)):
