@@ -224,7 +224,7 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune",
-                                  "track_turn_tune", "track_turn"])
+                                  "track_turn_tune", "track_turn", "track_hide_tune", "track_hide"])
 def test_tracking_suites_start_as_the_generator_draws_them(name):
     """The first tasks (push, hide, sweep: a ground-truth servo push checks that the rod hides
     the point) drawn again equal the committed ones (the whole suites: ``python -m
@@ -300,6 +300,38 @@ def test_the_track_early_suite_brings_the_rod_over_the_point_in_the_first_steps(
     for task in suite.tasks[:4]:  # (the first four: a servo push each)
         count, _, first = _servo_hides(env, task.to_dict())
         assert count >= 1 and first <= EARLY_STEPS, (task.name, first)
+
+
+def test_the_hide_suites_push_long_navy_boxes_and_grey_Ls_away_from_the_camera_behind_the_rod(env):
+    """``track_hide_tune`` and ``track_hide``: 16 hide pushes each; three in four a long
+    (aspect > 2) dark navy box, the fourth a grey L beside a grey L; the rod stands in front
+    of a part of the target at the start but not over the point, and a ground-truth servo push
+    hides the point for 1-3 steps and shows it again; the suites share no scene."""
+    import colorsys
+
+    from vfmpc.eval.make_suites import HIDE_STEPS, _servo_hides, _unoccluded
+
+    scenes = []
+    for name in ("track_hide_tune", "track_hide"):
+        suite = load_tasks(name)
+        assert len(suite.tasks) == 16 and suite.image_size == 64
+        for i, task in enumerate(suite.tasks):
+            assert task.name.endswith("_hide"), task.name
+            target = task.objects[0]
+            h, s, v = colorsys.rgb_to_hsv(*target["rgba"][:3])
+            if i % 4 == 3:
+                assert target["shape"] == "L" and s <= 0.12, task.name
+                assert any(o["shape"] == "L" and o["rgba"] == target["rgba"] for o in task.objects[1:]), task.name
+            else:
+                assert target["shape"] == "box" and 0.58 <= h <= 0.7 and v <= 0.35, task.name
+                assert max(target["size"][:2]) >= 2.1 * min(target["size"][:2]), task.name
+            scenes.append(json.dumps(task.objects, sort_keys=True))
+        for task in suite.tasks[:2]:  # (a servo push each)
+            env.reset(seed=task.seed, options={"scene": task.scene()})
+            assert not _unoccluded(env, task.scene(), task.seed), task.name
+            count, seen_again, _ = _servo_hides(env, task.to_dict())
+            assert HIDE_STEPS[0] <= count <= HIDE_STEPS[1] and seen_again, (task.name, count)
+    assert len(set(scenes)) == len(scenes)
 
 
 def test_the_turning_suites_hold_long_one_way_pushes_that_turn_every_kind_of_object(env):

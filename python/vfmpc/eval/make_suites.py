@@ -53,6 +53,13 @@ object (hide) or 3-5 cm before it (sweep), and a ground-truth servo push must hi
 within its first three steps; every shape, every camera, the colour classes of
 ``track_arrive_tune`` with pale ones (most near the rod's colour) twice as often, two in three
 points 3-6 mm inside an edge.
+``track_hide_tune`` and ``track_hide`` — 16 tasks each for the pusher rod hiding the point as
+it pushes away from the camera, drawn alike from two seeds (choose on ``track_hide_tune``,
+report on ``track_hide``): hide pushes only (within ±25° of straight away from the camera),
+the rod standing in front of a part of the target from the start — not over the point, 7×7
+render pixels around it seen — and a ground-truth servo push hiding the point for 1-3 steps
+and showing it again; three in four targets a long dark navy box (aspect 2.2-3.5, the long
+side at most 6.5 cm), the fourth a grey L with a grey L beside the push; every camera.
 ``track_turn_tune`` and ``track_turn`` — 24 tasks each of long one-way pushes that keep turning
 the object (``vfmpc track-eval --pushes straight``), drawn alike from two seeds (choose on
 ``track_turn_tune``, report on ``track_turn``): boxes of many aspects, L, T and cylinders, every
@@ -84,7 +91,8 @@ SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017, "mixed": 9017, "mi
                # Seeds neither tracking suite nor the third check draw (13017) used.
                "track_occlude_tune": 15017, "track_arrive_tune": 17017, "track_early_tune": 19017,
                # (21017 drew the stress variants of the early-arrival work)
-               "track_turn_tune": 23017, "track_turn": 25017}
+               "track_turn_tune": 23017, "track_turn": 25017,
+               "track_hide_tune": 27017, "track_hide": 29017}
 # Suites built by _push_task (the others by _rotate_task or, the tracking suites, their own),
 # and those of them with mixed objects.
 PUSH_SUITES = ("default", "tune", "mixed", "mixed_tune")
@@ -96,7 +104,8 @@ MIXED_DISTRACTORS = (1, 2)
 # to be clutter in a 0.36 m bin (the default suites' 0.06 + 0.04 seldom leaves room).
 MIXED_CLEARANCE = (0.02, 0.015)
 TRACK_SUITES = ("track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune",
-                "track_turn_tune", "track_turn")
+                "track_turn_tune", "track_turn", "track_hide_tune", "track_hide")
+HIDE_SUITES = ("track_hide_tune", "track_hide")
 TURN_SUITES = ("track_turn_tune", "track_turn")
 TRACK_TASKS = 24
 OCCLUDE_TASKS = 24
@@ -120,6 +129,13 @@ TURN_POINTS = ("centre", "off_centre", "edge")
 TURN_MIN = 1.0  # radians the target must turn under each check push
 TURN_CHECK_SEEDS = (0, 1)  # StraightPush seeds of the check pushes (track-eval draws its own)
 TURN_GAP = (0.01, 0.04)  # metres from the object's footprint circle to the pusher
+# track_hide(_tune): hide pushes only (the rod between the camera and the point, pushing away
+# from it), the rod standing in front of a part of the target from the start (not over the
+# point), servo-checked to hide the point for 1-3 steps and show it again; three in four
+# tasks a long dark navy box (aspect 2-3.5), the fourth a grey L with a grey L beside the push.
+HIDE_TASKS = 16
+HIDE_STEPS = (1, 3)
+HIDE_SPREAD = 25.0  # degrees either side of straight away from the camera
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 
 
@@ -397,6 +413,8 @@ def _colour(rng: np.random.Generator, kind: str) -> np.ndarray:
             step = rng.normal(size=3)
             return np.clip(ROD_RGB + u(0.0, 0.07) * step / np.linalg.norm(step), 0.0, 1.0)
         return np.array(colorsys.hsv_to_rgb(u(0, 1), u(0.0, 0.25), u(0.75, 1.0)))
+    if kind == "navy":  # a dark, clearly blue face: the long boxes of the hide suites
+        return np.array(colorsys.hsv_to_rgb(u(0.58, 0.7), u(0.5, 0.9), u(0.15, 0.35)))
     raise ValueError(f"colour: unknown colour class {kind!r}")
 
 
@@ -459,9 +477,11 @@ def _designated_point(rng: np.random.Generator, shape: str, size: list[float], n
 
 
 def _distractors(rng: np.random.Generator, rgb: np.ndarray, pos: np.ndarray, radius: float,
-                 direction: np.ndarray, pusher: np.ndarray, beside: bool = False) -> list[dict[str, Any]]:
+                 direction: np.ndarray, pusher: np.ndarray, beside: bool = False,
+                 beside_shape: str | None = None) -> list[dict[str, Any]]:
     """Half the time (always with ``beside``) a distractor of the target's own colour 1-3 cm
-    beside the push line; else (or as well) a random one elsewhere."""
+    beside the push line (of shape ``beside_shape`` if given); else (or as well) a random one
+    elsewhere."""
     from vfmpc.sim import objects as lib
     from vfmpc.sim.scene import BIN_HALF
 
@@ -475,6 +495,8 @@ def _distractors(rng: np.random.Generator, rgb: np.ndarray, pos: np.ndarray, rad
     normal = np.array([-direction[1], direction[0]])
     for where in wanted:
         shape = str(rng.choice(TRACK_SHAPES))
+        if where == "beside" and beside_shape is not None:
+            shape = beside_shape
         size = _size(rng, shape, elongated=False)
         r = lib.footprint_radius(shape, np.asarray(size))
         colour = rgb if where == "beside" else _colour(rng, str(rng.choice(TRACK_COLOURS)))
@@ -531,8 +553,9 @@ def _servo_hides(env: Any, task: dict[str, Any]) -> tuple[int, bool, int | None]
 
 
 def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = False,
-                arrive: bool = False, early: bool = False) -> dict[str, Any]:
-    """Task ``index`` of a tracking suite (see the module docstring); with ``occlude``, of
+                arrive: bool = False, early: bool = False, hide: bool = False) -> dict[str, Any]:
+    """Task ``index`` of a tracking suite (see the module docstring); with ``hide``, of
+    ``track_hide(_tune)`` (hide pushes of long navy boxes and grey L beside grey L); with ``occlude``, of
     ``track_occlude_tune`` (hide or sweep, a pale target, a same-coloured distractor beside);
     with ``arrive``, of ``track_arrive_tune`` (hide or sweep, pushes spread wider); with
     ``early``, of ``track_early_tune`` (as ``arrive``, the rod over the point within
@@ -548,8 +571,13 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         kind, colour_class = ("hide", "sweep")[index % 2], ARRIVE_COLOURS[(index // 2) % len(ARRIVE_COLOURS)]
     if early:
         kind, colour_class = ("hide", "sweep")[index % 2], EARLY_COLOURS[(index // 2) % len(EARLY_COLOURS)]
+    l_beside = hide and index % 4 == 3
+    if hide:
+        kind, colour_class = "hide", "grey" if l_beside else "navy"
     wide = arrive or early
     hide_spread, sweep_spread = (ARRIVE_HIDE_SPREAD, ARRIVE_SWEEP_SPREAD) if wide else (35.0, 20.0)
+    if hide:
+        hide_spread = HIDE_SPREAD
     goal_px = ARRIVE_GOAL_PX if wide else (4.0, 6.0)
     hide_gap, sweep_run = (EARLY_HIDE_GAP, EARLY_SWEEP_RUN) if early else ((0.025, 0.05), (0.05, 0.08))
     while True:
@@ -557,7 +585,9 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         shape = TRACK_SHAPES[(index // 2 if occlude or wide else index) % len(TRACK_SHAPES)]
         if kind == "rotate":
             shape = "box" if rng.random() < 0.5 else "T"
-        size = _size(rng, shape, elongated=kind == "rotate")
+        if hide:
+            shape = "L" if l_beside else "box"
+        size = _size(rng, shape, elongated=kind == "rotate" or (hide and not l_beside))
         rgb = _colour(rng, colour_class)
         half = lib.footprint_half_extents(shape, np.asarray(size))
         radius = lib.footprint_radius(shape, np.asarray(size))
@@ -603,14 +633,25 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.3)),
                                    float(rng.uniform(0.4, 1.0)))
         objects = [_object_dict(target, pos, yaw)] + _distractors(rng, rgb, pos, radius, direction, pusher,
-                                                                  beside=occlude)
-        if occlude and (len(objects) < 2 or objects[1]["rgba"] != objects[0]["rgba"]):
+                                                                  beside=occlude or l_beside,
+                                                                  beside_shape="L" if l_beside else None)
+        if (occlude or l_beside) and (len(objects) < 2 or objects[1]["rgba"] != objects[0]["rgba"]):
             continue  # the same-coloured distractor did not fit beside the push
+
         scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
-        if not _placed_unoccluded(env, scene, index):
+        if hide:
+            # The rod stands in front of a part of the target from the start, but not over the point.
+            try:
+                env.reset(seed=index, options={"scene": scene})
+            except ValueError:  # an object outside the bin
+                continue
+            if _unoccluded(env, scene, index):
+                continue
+        elif not _placed_unoccluded(env, scene, index):
             continue
         designated = [{"object": 0, "local": [round(float(v), 4) for v in p]} for p in locals_]
-        if any(hidden(env, designated)):
+        if any(hidden(env, designated)) or (hide and not _visible(env, 0, env.project(
+                env.body_point(0, designated[0]["local"])[None])[0])):
             continue
         starts = [env.project(env.body_point(0, p["local"])[None])[0] for p in designated]
         if kind == "rotate":
@@ -637,6 +678,8 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
             if count == 0 or (kind == "sweep" and not seen_again):
                 continue
             if early and first > EARLY_STEPS:
+                continue
+            if hide and not (HIDE_STEPS[0] <= count <= HIDE_STEPS[1] and seen_again):
                 continue
         return task
 
@@ -762,6 +805,12 @@ DESCRIPTIONS = {
     "generated by python -m vfmpc.eval.make_suites",
     "track_turn_tune": "24 tracking tasks drawn like 'track_turn' from another seed, for choosing tracker "
     "settings (report on 'track_turn'); generated by python -m vfmpc.eval.make_suites",
+    "track_hide_tune": "16 tracking tasks for choosing tracker settings against the pusher rod hiding the point "
+    "as it pushes away from the camera (report on 'track_hide'): three in four a long dark navy box "
+    "(aspect 2.2-3.5), the fourth a grey L beside a grey L; a ground-truth servo push hides the point for "
+    "1-3 steps and shows it again; generated by python -m vfmpc.eval.make_suites",
+    "track_hide": "16 tracking tasks drawn like 'track_hide_tune' from another seed (held out: report once); "
+    "generated by python -m vfmpc.eval.make_suites",
     "track_occlude_tune": "24 tracking tasks for choosing tracker settings against the pusher rod "
     "(report on 'track'): hide and sweep pushes of pale targets (the near-white rod's colours) with "
     "a same-coloured distractor beside; generated by python -m vfmpc.eval.make_suites",
@@ -774,7 +823,8 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
     rng = np.random.default_rng(SUITE_SEEDS[name])
     env = PushEnv(image_size=IMAGE_SIZE)
     if count is None:
-        count = OCCLUDE_TASKS if name == "track_occlude_tune" else TRACK_TASKS if name in TRACK_SUITES else 10
+        count = OCCLUDE_TASKS if name == "track_occlude_tune" else HIDE_TASKS if name in HIDE_SUITES \
+            else TRACK_TASKS if name in TRACK_SUITES else 10
     try:
         if name in PUSH_SUITES:
             tasks = [_push_task(env, rng, i, mixed=name in MIXED_SUITES) for i in range(count)]
@@ -782,7 +832,8 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
             tasks = [_turn_task(env, rng, i) for i in range(count)]
         elif name in TRACK_SUITES:
             tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune",
-                                 arrive=name == "track_arrive_tune", early=name == "track_early_tune")
+                                 arrive=name == "track_arrive_tune", early=name == "track_early_tune",
+                                 hide=name in HIDE_SUITES)
                      for i in range(count)]
         else:
             tasks = [_rotate_task(env, rng, i) for i in range(count)]
