@@ -224,7 +224,7 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune",
-                                  "track_turn_tune", "track_turn"])
+                                  "track_turn_tune", "track_turn", "track_fastturn_tune", "track_fastturn"])
 def test_tracking_suites_start_as_the_generator_draws_them(name):
     """The first tasks (push, hide, sweep: a ground-truth servo push checks that the rod hides
     the point) drawn again equal the committed ones (the whole suites: ``python -m
@@ -335,6 +335,39 @@ def test_the_turning_suites_hold_long_one_way_pushes_that_turn_every_kind_of_obj
         scenes.append({json.dumps(t.objects, sort_keys=True) for t in suite.tasks})
     track = {json.dumps(t.objects, sort_keys=True) for t in load_tasks("track").tasks}
     assert not scenes[0] & scenes[1] and not (scenes[0] | scenes[1]) & track
+
+
+def test_the_fast_turning_suites_hold_small_L_and_T_turned_fast_with_points_near_edges(env):
+    """``track_fastturn_tune`` and ``track_fastturn``: 24 tasks each, one L or T alone, every
+    colour class and camera, the point 2-5 mm inside an edge (near an arm's end in half of
+    them); the check pushes turn the target more than 1.2 rad, one step by 0.15 rad at
+    least; the two suites share no scene with each other or with ``track_turn``."""
+    from vfmpc.eval.make_suites import (FASTTURN_ARM_END, FASTTURN_EDGE, FASTTURN_MIN, FASTTURN_STEP,
+                                        TURN_CHECK_SEEDS, edge_distance, straight_turns, top_rectangles)
+
+    scenes = []
+    for name in ("track_fastturn_tune", "track_fastturn"):
+        suite = load_tasks(name)
+        assert len(suite.tasks) == 24 and suite.image_size == 64
+        assert {t.objects[0]["shape"] for t in suite.tasks} == {"L", "T"}
+        assert {len(t.objects) for t in suite.tasks} == {1}
+        assert {t.robot for t in suite.tasks} == set(range(10))
+        for t in suite.tasks:
+            o, local = t.objects[0], np.asarray(t.designated[0].local)
+            assert FASTTURN_EDGE[0] - 1e-4 <= edge_distance(o["shape"], o["size"], local) <= FASTTURN_EDGE[1] + 1e-4
+            if t.name.endswith("arm_end"):
+                ends = [np.array([cx, cy]) + sign * max(hx, hy) * (np.array([1.0, 0.0]) if hx >= hy else np.array([0.0, 1.0]))
+                        for cx, cy, hx, hy in top_rectangles(o["shape"], o["size"]) for sign in (-1.0, 1.0)]
+                assert min(np.linalg.norm(local - e) for e in ends) <= FASTTURN_ARM_END + 1e-4
+        assert sum(t.name.endswith("arm_end") for t in suite.tasks) == 12
+        for task in suite.tasks[:2]:  # (the first two: two pushes each)
+            for seed in TURN_CHECK_SEEDS:
+                steps: list[float] = []
+                turned, inside = straight_turns(env, task.to_dict(), seed, steps)
+                assert turned > FASTTURN_MIN and inside and max(map(abs, steps)) > FASTTURN_STEP, (name, task.name)
+        scenes.append({json.dumps(t.objects, sort_keys=True) for t in suite.tasks})
+    turn = {json.dumps(t.objects, sort_keys=True) for n in ("track_turn_tune", "track_turn") for t in load_tasks(n).tasks}
+    assert not scenes[0] & scenes[1] and not (scenes[0] | scenes[1]) & turn
 
 
 def test_tracking_suites_cover_what_a_scene_holds(env):

@@ -60,6 +60,15 @@ colour class, every camera, points near the centre (a cylinder's within 2 mm: it
 unseen), anywhere inside or near an edge, single objects and clutter; the pusher starts 1-4 cm
 from the object on any side, and two ``StraightPush`` check pushes must both turn the target
 more than a radian and keep the point in the image.
+``track_fastturn_tune`` and ``track_fastturn`` — 24 tasks each of fast turns of L and T shapes
+under one-way pushes (``--pushes straight``), drawn alike from two seeds (choose on
+``track_fastturn_tune``, report on ``track_fastturn``): one L or T, smaller than the other
+suites' (bounding box 4.4-9 cm, bars 1.6-2.8 cm thick) and lighter (0.05-0.2 kg, friction
+0.3-0.8), so that they turn faster, every colour class
+(pale ones too) and camera, the point 2-5 mm inside an edge, half of them also within 8 mm of
+an arm's end; the pusher starts 1-4 cm from the object on any side, and two ``StraightPush``
+check pushes must both turn it more than 1.2 rad in the 15 steps, 0.15 rad in one step at
+least, and keep the point in the image.
 """
 from __future__ import annotations
 
@@ -84,7 +93,8 @@ SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017, "mixed": 9017, "mi
                # Seeds neither tracking suite nor the third check draw (13017) used.
                "track_occlude_tune": 15017, "track_arrive_tune": 17017, "track_early_tune": 19017,
                # (21017 drew the stress variants of the early-arrival work)
-               "track_turn_tune": 23017, "track_turn": 25017}
+               "track_turn_tune": 23017, "track_turn": 25017,
+               "track_fastturn_tune": 27017, "track_fastturn": 29017}
 # Suites built by _push_task (the others by _rotate_task or, the tracking suites, their own),
 # and those of them with mixed objects.
 PUSH_SUITES = ("default", "tune", "mixed", "mixed_tune")
@@ -96,8 +106,9 @@ MIXED_DISTRACTORS = (1, 2)
 # to be clutter in a 0.36 m bin (the default suites' 0.06 + 0.04 seldom leaves room).
 MIXED_CLEARANCE = (0.02, 0.015)
 TRACK_SUITES = ("track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune",
-                "track_turn_tune", "track_turn")
+                "track_turn_tune", "track_turn", "track_fastturn_tune", "track_fastturn")
 TURN_SUITES = ("track_turn_tune", "track_turn")
+FASTTURN_SUITES = ("track_fastturn_tune", "track_fastturn")
 TRACK_TASKS = 24
 OCCLUDE_TASKS = 24
 # track_arrive_tune: task i is hide or sweep (i % 2), shape TRACK_SHAPES[(i // 2) % 4], colour
@@ -120,6 +131,17 @@ TURN_POINTS = ("centre", "off_centre", "edge")
 TURN_MIN = 1.0  # radians the target must turn under each check push
 TURN_CHECK_SEEDS = (0, 1)  # StraightPush seeds of the check pushes (track-eval draws its own)
 TURN_GAP = (0.01, 0.04)  # metres from the object's footprint circle to the pusher
+# track_fastturn(_tune): task i has shape FASTTURN_SHAPES[i % 2], colour class
+# FASTTURN_COLOURS[(i // 2) % 5], point kind FASTTURN_POINTS[(i // 2) % 2], robot i % 10; a
+# single object, smaller than track_turn's L and T (they turn faster), the point 2-5 mm inside
+# an edge (near an arm's end: within FASTTURN_ARM_END of the far end of a bar).
+FASTTURN_SHAPES = ("L", "T")
+FASTTURN_COLOURS = ("bright", "pale", "dark", "grey", "low_contrast")
+FASTTURN_POINTS = ("edge", "arm_end")
+FASTTURN_EDGE = (0.002, 0.005)  # metres inside the outline
+FASTTURN_ARM_END = 0.008  # metres from a bar's far end
+FASTTURN_MIN = 1.2  # radians each check push must turn the target
+FASTTURN_STEP = 0.15  # radians the fastest step of each check push must turn it
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 
 
@@ -641,9 +663,10 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         return task
 
 
-def straight_turns(env: Any, task: dict[str, Any], seed: int) -> tuple[float, bool]:
+def straight_turns(env: Any, task: dict[str, Any], seed: int, steps: list[float] | None = None) -> tuple[float, bool]:
     """Push ``task`` with ``StraightPush(seed)`` (no rendering): (radians the target turned,
-    accumulated step by step; every designated point stayed inside the image)."""
+    accumulated step by step; every designated point stayed inside the image). ``steps``, when
+    given, gets each step's turn (radians, signed) appended."""
     from vfmpc.control import StraightPush
     from vfmpc.eval.tasks import parse_tasks
 
@@ -657,7 +680,10 @@ def straight_turns(env: Any, task: dict[str, Any], seed: int) -> tuple[float, bo
     for _ in range(parsed.steps):
         env.advance(push.act(env, obs))
         now = env.object_pose(0)[2]
-        turned += math.remainder(now - yaw, 2 * math.pi)
+        step = math.remainder(now - yaw, 2 * math.pi)
+        turned += step
+        if steps is not None:
+            steps.append(step)
         yaw = now
         for p in parsed.designated:
             pixel = env.project(env.body_point(p.object, p.local)[None])[0]
@@ -731,6 +757,73 @@ def _turn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]
             return task
 
 
+def _fastturn_point(rng: np.random.Generator, shape: str, size: list[float], kind: str) -> list[float]:
+    """An L's or T's top-face point FASTTURN_EDGE inside its outline; for ``arm_end`` also within
+    FASTTURN_ARM_END of the far end of one of its bars (drawn at random)."""
+    rects = top_rectangles(shape, size)
+    extent = max(max(abs(cx) + hx, abs(cy) + hy) for cx, cy, hx, hy in rects)
+    ends = []  # both ends of each bar along its length
+    for cx, cy, hx, hy in rects:
+        along = np.array([1.0, 0.0]) if hx >= hy else np.array([0.0, 1.0])
+        half = max(hx, hy)
+        ends += [np.array([cx, cy]) + sign * half * along for sign in (-1.0, 1.0)]
+    while True:
+        point = rng.uniform(-extent, extent, 2)
+        if not FASTTURN_EDGE[0] <= edge_distance(shape, size, point) <= FASTTURN_EDGE[1]:
+            continue
+        if kind == "arm_end" and min(np.linalg.norm(point - e) for e in ends) > FASTTURN_ARM_END:
+            continue
+        return [round(float(v), 4) for v in point]
+
+
+def _fastturn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
+    """Task ``index`` of ``track_fastturn`` or ``track_fastturn_tune`` (see the module docstring)."""
+    from vfmpc.sim import objects as lib
+    from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
+
+    shape = FASTTURN_SHAPES[index % len(FASTTURN_SHAPES)]
+    colour_class = FASTTURN_COLOURS[(index // 2) % len(FASTTURN_COLOURS)]
+    point_kind = FASTTURN_POINTS[(index // 2) % len(FASTTURN_POINTS)]
+    while True:
+        t = rng.uniform(0.008, 0.014)
+        size = [rng.uniform(0.022, 0.045), rng.uniform(0.022, 0.045), t, rng.uniform(0.01, 0.02)]
+        rgb = _colour(rng, colour_class)
+        half = lib.footprint_half_extents(shape, np.asarray(size))
+        radius = lib.footprint_radius(shape, np.asarray(size))
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        pos = rng.uniform(-0.06, 0.06, 2)
+        angle = float(rng.uniform(-math.pi, math.pi))
+        pusher = pos + (radius + rng.uniform(*TURN_GAP)) * np.array([math.cos(angle), math.sin(angle)])
+        if np.any(np.abs(pusher) > PUSHER_LIMIT) or _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + 0.006:
+            continue
+        target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.2)),
+                                   float(rng.uniform(0.3, 0.8)))
+        objects = [_object_dict(target, pos, yaw)]
+        scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
+        if not _placed_unoccluded(env, scene, index):
+            continue
+        designated = [{"object": 0, "local": _fastturn_point(rng, shape, size, point_kind)}]
+        if any(hidden(env, designated)):
+            continue
+        point = env.body_point(0, designated[0]["local"])
+        start = env.project(point[None])[0]
+        direction = (pos - pusher) / np.linalg.norm(pos - pusher)
+        _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(4.0, 8.0)))
+        if np.any(start < 2) or np.any(start > IMAGE_SIZE - 3) \
+                or np.any(start + offset < 2) or np.any(start + offset > IMAGE_SIZE - 3):
+            continue
+        task = {"name": f"fast{index:02d}_{shape}_{point_kind}", "seed": index, "robot": index % 10,
+                "steps": STEPS, "pusher": scene["pusher"], "objects": objects, "designated": designated,
+                "goals": [{"offset_px": [round(float(v), 3) for v in offset]}]}
+        ok = True
+        for seed in TURN_CHECK_SEEDS:
+            steps: list[float] = []
+            turned, inside = straight_turns(env, task, seed, steps)
+            ok &= turned > FASTTURN_MIN and inside and max(abs(v) for v in steps) > FASTTURN_STEP
+        if ok:
+            return task
+
+
 DESCRIPTIONS = {
     "default": "10 pushes of novel objects, designated pixel 4-6 px from its goal at 64x64, "
     "pusher 5-8 cm behind the object w.r.t. the goal direction (within 40 deg); "
@@ -762,6 +855,12 @@ DESCRIPTIONS = {
     "generated by python -m vfmpc.eval.make_suites",
     "track_turn_tune": "24 tracking tasks drawn like 'track_turn' from another seed, for choosing tracker "
     "settings (report on 'track_turn'); generated by python -m vfmpc.eval.make_suites",
+    "track_fastturn_tune": "24 tracking tasks for choosing tracker settings against fast turns of L and T "
+    "shapes under one-way pushes (report on 'track_fastturn'): small L and T of every colour class, every camera, "
+    "points 2-5 mm inside an edge or near an arm's end, never hidden at the start; two straight check pushes "
+    "turn each more than 1.2 rad, 0.15 rad in one step at least; generated by python -m vfmpc.eval.make_suites",
+    "track_fastturn": "24 tracking tasks drawn like 'track_fastturn_tune' from another seed (choose on the tune "
+    "suite); generated by python -m vfmpc.eval.make_suites",
     "track_occlude_tune": "24 tracking tasks for choosing tracker settings against the pusher rod "
     "(report on 'track'): hide and sweep pushes of pale targets (the near-white rod's colours) with "
     "a same-coloured distractor beside; generated by python -m vfmpc.eval.make_suites",
@@ -780,6 +879,8 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
             tasks = [_push_task(env, rng, i, mixed=name in MIXED_SUITES) for i in range(count)]
         elif name in TURN_SUITES:
             tasks = [_turn_task(env, rng, i) for i in range(count)]
+        elif name in FASTTURN_SUITES:
+            tasks = [_fastturn_task(env, rng, i) for i in range(count)]
         elif name in TRACK_SUITES:
             tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune",
                                  arrive=name == "track_arrive_tune", early=name == "track_early_tune")
