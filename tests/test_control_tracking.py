@@ -124,6 +124,40 @@ def test_a_face_that_keeps_turning_as_it_nears_the_camera_is_followed(squash):
     assert errors.max() < 0.8, errors
 
 
+@pytest.mark.parametrize("stop", [6, 9])
+def test_a_fast_turn_that_stops_while_no_rigid_fit_converges_does_not_run_on(monkeypatch, stop):
+    """An L turns 6 degrees a step and stops dead (pushed against a wall) after ``stop``
+    steps; from then on every rigid registration fails, as they did for a pale L held against
+    the bin's wall (ECC diverged from every start), and only the template match is left. The
+    match must find the face unturned: matched only under the prediction (the last step's
+    turn again) it kept spinning the face about its centre, the point near the arm's end
+    4.4-6.3 px off by the end."""
+    centre0, body = np.array([128.0, 120.0]), np.array([21.0, 15.0])  # near the end of the long arm
+    frames, truth = [], []
+    for t in range(16):
+        moving = min(t, stop)
+        angle, centre = np.radians(6.0 * moving), centre0 + moving * np.array([1.5, 1.0])
+        frames.append(_scene(centre, angle, shape="L", colour=(230, 230, 225)))
+        c, s = np.cos(angle), np.sin(angle)
+        truth.append(centre + body @ np.array([[c, s], [-s, c]]))
+    ecc, stopped = cv2.findTransformECC, [False]
+
+    def failing(template, image, warp, motion, *args):
+        if stopped[0] and motion != cv2.MOTION_AFFINE:
+            raise cv2.error("Iterations do not converge")
+        return ecc(template, image, warp, motion, *args)
+
+    monkeypatch.setattr(cv2, "findTransformECC", failing)
+    tracker = FlowTracker(TASK, size=SIZE)
+    tracker.reset_frame(frames[0], _task_pixels(truth[0]))
+    errors = []
+    for t in range(1, 16):
+        stopped[0] = t > stop
+        errors.append(np.linalg.norm(tracker.update(frames[t]) - _task_pixels(truth[t]), axis=1).max())
+    errors = np.array(errors)
+    assert errors.max() < 0.5, errors
+
+
 def test_the_point_is_recovered_after_a_band_hides_it():
     """A rod-coloured band sweeps over the designated point while the box creeps on: the
     estimate stays near while it is hidden and is back on the point once the band has

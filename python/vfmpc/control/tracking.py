@@ -140,6 +140,7 @@ _ECC_ITERATIONS = 50
 _ECC_BLUR = 5  # px of OpenCV's ECC pre-smoothing: the basin of a registration
 _MATCH_PRIOR = 0.002  # template-match score lost per (task px)^2 away from the prediction
 _MATCH_TURNS = (0.0,)  # degrees the template is turned by for matching
+_HELD_TURN = 3.0  # degrees the last step must have turned for the match to try the last estimate's turn too
 _START_TURNS = (-20.0, 20.0)  # and the prediction, for more registration starts (a fast turn)
 _MIN_VISIBLE = 0.15  # least share of the template a registration must see
 _FREE_JUMP = 1.5  # task px a candidate may lie from the prediction and the last estimate at no cost
@@ -153,6 +154,8 @@ _FACE_SEEN = 0.1  # share of the face that must be seen for that rule to apply
 _JUMP_OUTLINE = 0.5  # least agreement of the seen ring round the face for a candidate beyond the free jump
 _REFINE_GAIN = 0.002  # agreement an affine refinement must add to replace the rigid fit
 _REFINE_MOVE = 0.5  # task px it may move a point at most
+_REFINE_CLEAR = 0.04  # or, agreement it must add to move a point further,
+_REFINE_FAR = 2.0  # up to this many task px
 _LEARN_TURN = 8.0  # degrees a face must have turned before its foreshortening is read off
 _LEARN_SCORE = 0.8  # agreement of an affine fit that the foreshortening is learnt from
 _ZOOM_STEP = 0.03  # largest change of a face's zoom per update (a face nearing the camera grows <= 2 %)
@@ -607,6 +610,11 @@ class FlowTracker:
         moved = np.abs(_apply(refined, anchors) - _apply(rigid, anchors)).max()
         if agreement > score + _REFINE_GAIN and moved <= _REFINE_MOVE * self.scale:
             return refined
+        if agreement > score + _REFINE_CLEAR and moved <= _REFINE_FAR * self.scale:
+            # A refinement that agrees far better may move the points further: late in a
+            # fast turn of an L or T the rigid fit (of the learnt foreshortening and zoom)
+            # can lag the face by 1-2 px where the affine fit lies on it.
+            return refined
         return rigid
 
     def _seen_share(self, face: _Face, known: np.ndarray, warp: np.ndarray, lo: np.ndarray) -> float:
@@ -665,12 +673,23 @@ class FlowTracker:
 
     def _match(self, face: _Face, channel: np.ndarray, predicted: np.ndarray, lo: np.ndarray) -> np.ndarray:
         """Template matching of the face over the search region, under the predicted turn
-        and shape and turned a little either way (a fast turn): the best translation and
-        turn, mildly preferring the predicted place."""
+        and shape (turned by ``_MATCH_TURNS``) and under the last estimate's: the best
+        translation and turn, mildly preferring the predicted place.
+
+        The last estimate's turn is matched as well because the prediction repeats the last
+        step's turn: when a fast turn stops (the face pushed against the bin's wall) and no
+        registration converges, the match alone decides, and under the predicted turn only
+        it kept the face spinning on about its centre, step after step. After a slow turn
+        the two guesses differ by little more than noise, and the second only perturbed
+        tracks under the rod: it is tried after a turn of more than ``_HELD_TURN``."""
         best, best_score = predicted, -np.inf
         turns = (0.0,) if face.round else _MATCH_TURNS
-        for degrees in turns:
-            guess = self._turned(face, predicted, degrees)
+        guesses = [self._turned(face, predicted, d) for d in turns]
+        if not face.round and abs(_angle(face.step[:, :2])) > _HELD_TURN:
+            held = face.warp.copy()
+            held[:, 2] = _apply(predicted, face.centre[None])[0] - held[:, :2] @ face.centre
+            guesses.append(held)
+        for guess in guesses:
             local = self._local(face, guess, lo)
             box = _apply(local, _corners(face.template.shape))
             shift = np.floor(box.min(0)) - 1
