@@ -756,10 +756,43 @@ def _turn_point(rng: np.random.Generator, shape: str, size: list[float], kind: s
             return [round(float(v), 4) for v in point]
 
 
+def _turn_start(rng: np.random.Generator, shape: str, size: list[float]
+                ) -> tuple[float, np.ndarray, np.ndarray, float] | None:
+    """The turning suites' start: the target's yaw and position anywhere, the pusher
+    ``TURN_GAP`` beyond its footprint circle on any side: (yaw, position, pusher, footprint
+    radius), or None where the pusher would start out of its range or against the object."""
+    from vfmpc.sim import objects as lib
+    from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
+
+    half = lib.footprint_half_extents(shape, np.asarray(size))
+    radius = lib.footprint_radius(shape, np.asarray(size))
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    pos = rng.uniform(-0.06, 0.06, 2)
+    angle = float(rng.uniform(-math.pi, math.pi))  # where the pusher starts, seen from the object
+    pusher = pos + (radius + rng.uniform(*TURN_GAP)) * np.array([math.cos(angle), math.sin(angle)])
+    if np.any(np.abs(pusher) > PUSHER_LIMIT) or _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + 0.006:
+        return None
+    return yaw, pos, pusher, radius
+
+
+def _turn_goal(env: Any, rng: np.random.Generator, local: list[float], pos: np.ndarray,
+               pusher: np.ndarray) -> np.ndarray | None:
+    """The turning suites' goal: 4-8 px along the push from the designated point (object 0's
+    ``local``, ``env`` reset to the scene), or None where the point or its goal lies within
+    2 px of the image's border."""
+    point = env.body_point(0, local)
+    start = env.project(point[None])[0]
+    direction = (pos - pusher) / np.linalg.norm(pos - pusher)
+    _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(4.0, 8.0)))
+    if np.any(start < 2) or np.any(start > IMAGE_SIZE - 3) \
+            or np.any(start + offset < 2) or np.any(start + offset > IMAGE_SIZE - 3):
+        return None
+    return offset
+
+
 def _turn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
     """Task ``index`` of ``track_turn`` or ``track_turn_tune`` (see the module docstring)."""
     from vfmpc.sim import objects as lib
-    from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
 
     shape = TURN_SHAPES[index % len(TURN_SHAPES)]
     colour_class = TURN_COLOURS[(index // 2) % len(TURN_COLOURS)]
@@ -767,14 +800,10 @@ def _turn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]
     while True:
         size = _size(rng, shape, elongated=False)
         rgb = _colour(rng, colour_class)
-        half = lib.footprint_half_extents(shape, np.asarray(size))
-        radius = lib.footprint_radius(shape, np.asarray(size))
-        yaw = float(rng.uniform(-math.pi, math.pi))
-        pos = rng.uniform(-0.06, 0.06, 2)
-        angle = float(rng.uniform(-math.pi, math.pi))  # where the pusher starts, seen from the object
-        pusher = pos + (radius + rng.uniform(*TURN_GAP)) * np.array([math.cos(angle), math.sin(angle)])
-        if np.any(np.abs(pusher) > PUSHER_LIMIT) or _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + 0.006:
+        placed = _turn_start(rng, shape, size)
+        if placed is None:
             continue
+        yaw, pos, pusher, radius = placed
         target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.3)),
                                    float(rng.uniform(0.4, 1.0)))
         objects = [_object_dict(target, pos, yaw)]
@@ -787,12 +816,8 @@ def _turn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]
         designated = [{"object": 0, "local": _turn_point(rng, shape, size, point_kind)}]
         if any(hidden(env, designated)):
             continue
-        point = env.body_point(0, designated[0]["local"])
-        start = env.project(point[None])[0]
-        direction = (pos - pusher) / np.linalg.norm(pos - pusher)
-        _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(4.0, 8.0)))
-        if np.any(start < 2) or np.any(start > IMAGE_SIZE - 3) \
-                or np.any(start + offset < 2) or np.any(start + offset > IMAGE_SIZE - 3):
+        offset = _turn_goal(env, rng, designated[0]["local"], pos, pusher)
+        if offset is None:
             continue
         task = {"name": f"turn{index:02d}_{shape}_{point_kind}", "seed": index, "robot": index % 10, "steps": STEPS,
                 "pusher": scene["pusher"], "objects": objects, "designated": designated,
@@ -824,7 +849,6 @@ def _fastturn_point(rng: np.random.Generator, shape: str, size: list[float], kin
 def _fastturn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
     """Task ``index`` of ``track_fastturn`` or ``track_fastturn_tune`` (see the module docstring)."""
     from vfmpc.sim import objects as lib
-    from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
 
     shape = FASTTURN_SHAPES[index % len(FASTTURN_SHAPES)]
     colour_class = FASTTURN_COLOURS[(index // 2) % len(FASTTURN_COLOURS)]
@@ -833,14 +857,10 @@ def _fastturn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, 
         t = rng.uniform(0.008, 0.014)
         size = [rng.uniform(0.022, 0.045), rng.uniform(0.022, 0.045), t, rng.uniform(0.01, 0.02)]
         rgb = _colour(rng, colour_class)
-        half = lib.footprint_half_extents(shape, np.asarray(size))
-        radius = lib.footprint_radius(shape, np.asarray(size))
-        yaw = float(rng.uniform(-math.pi, math.pi))
-        pos = rng.uniform(-0.06, 0.06, 2)
-        angle = float(rng.uniform(-math.pi, math.pi))
-        pusher = pos + (radius + rng.uniform(*TURN_GAP)) * np.array([math.cos(angle), math.sin(angle)])
-        if np.any(np.abs(pusher) > PUSHER_LIMIT) or _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + 0.006:
+        placed = _turn_start(rng, shape, size)
+        if placed is None:
             continue
+        yaw, pos, pusher, _ = placed
         target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.2)),
                                    float(rng.uniform(0.3, 0.8)))
         objects = [_object_dict(target, pos, yaw)]
@@ -850,12 +870,8 @@ def _fastturn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, 
         designated = [{"object": 0, "local": _fastturn_point(rng, shape, size, point_kind)}]
         if any(hidden(env, designated)):
             continue
-        point = env.body_point(0, designated[0]["local"])
-        start = env.project(point[None])[0]
-        direction = (pos - pusher) / np.linalg.norm(pos - pusher)
-        _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(4.0, 8.0)))
-        if np.any(start < 2) or np.any(start > IMAGE_SIZE - 3) \
-                or np.any(start + offset < 2) or np.any(start + offset > IMAGE_SIZE - 3):
+        offset = _turn_goal(env, rng, designated[0]["local"], pos, pusher)
+        if offset is None:
             continue
         task = {"name": f"fast{index:02d}_{shape}_{point_kind}", "seed": index, "robot": index % 10,
                 "steps": STEPS, "pusher": scene["pusher"], "objects": objects, "designated": designated,
