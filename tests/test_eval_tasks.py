@@ -228,8 +228,9 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
                                   "track_fastturn_tune", "track_fastturn"])
 def test_tracking_suites_start_as_the_generator_draws_them(name):
     """The first tasks (push, hide, sweep: a ground-truth servo push checks that the rod hides
-    the point) drawn again equal the committed ones (the whole suites: ``python -m
-    vfmpc.eval.make_suites --suites track,track_tune``, a few minutes)."""
+    the point) drawn again equal the committed ones. Not the whole suites: a marginal simulated
+    check can fall the other way on another CPU and change every later draw
+    (docs/EVALUATION.md, under the command list)."""
     from vfmpc.eval.make_suites import make_suite
 
     drawn = make_suite(name, count=3)["tasks"]
