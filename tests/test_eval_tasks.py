@@ -364,8 +364,8 @@ def test_the_turning_suites_hold_long_one_way_pushes_that_turn_every_kind_of_obj
         assert sum(np.abs(c - ROD_RGB).max() <= 0.07 or c.min() >= 0.6 for c in rgb) >= 3  # pale
         for task in suite.tasks[:2]:  # (the first two: two pushes each)
             for seed in TURN_CHECK_SEEDS:
-                turned, inside = straight_turns(env, task.to_dict(), seed)
-                assert turned > TURN_MIN and inside, (name, task.name, seed, turned)
+                check = straight_turns(env, task.to_dict(), seed)
+                assert check.turned > TURN_MIN and check.inside, (name, task.name, seed, check)
         scenes.append({json.dumps(t.objects, sort_keys=True) for t in suite.tasks})
     track = {json.dumps(t.objects, sort_keys=True) for t in load_tasks("track").tasks}
     assert not scenes[0] & scenes[1] and not (scenes[0] | scenes[1]) & track
@@ -396,9 +396,8 @@ def test_the_fast_turning_suites_hold_small_L_and_T_turned_fast_with_points_near
         assert sum(t.name.endswith("arm_end") for t in suite.tasks) == 12
         for task in suite.tasks[:2]:  # (the first two: two pushes each)
             for seed in TURN_CHECK_SEEDS:
-                steps: list[float] = []
-                turned, inside = straight_turns(env, task.to_dict(), seed, steps)
-                assert turned > FASTTURN_MIN and inside and max(map(abs, steps)) > FASTTURN_STEP, (name, task.name)
+                check = straight_turns(env, task.to_dict(), seed)
+                assert check.turned > FASTTURN_MIN and check.inside and check.largest_step > FASTTURN_STEP, (name, task.name)
         scenes.append({json.dumps(t.objects, sort_keys=True) for t in suite.tasks})
     turn = {json.dumps(t.objects, sort_keys=True) for n in ("track_turn_tune", "track_turn") for t in load_tasks(n).tasks}
     assert not scenes[0] & scenes[1] and not (scenes[0] | scenes[1]) & turn

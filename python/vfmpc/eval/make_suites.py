@@ -84,7 +84,7 @@ import colorsys
 import dataclasses
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -708,10 +708,16 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         return task
 
 
-def straight_turns(env: Any, task: dict[str, Any], seed: int, steps: list[float] | None = None) -> tuple[float, bool]:
-    """Push ``task`` with ``StraightPush(seed)`` (no rendering): (radians the target turned,
-    accumulated step by step; every designated point stayed inside the image). ``steps``, when
-    given, gets each step's turn (radians, signed) appended."""
+class TurnCheck(NamedTuple):
+    """What a straight check push did to the target."""
+
+    turned: float  # radians it turned, accumulated step by step (absolute value of the signed sum)
+    largest_step: float  # radians of its largest turn in one step
+    inside: bool  # every designated point stayed inside the image
+
+
+def straight_turns(env: Any, task: dict[str, Any], seed: int) -> TurnCheck:
+    """Push ``task`` with ``StraightPush(seed)`` (no rendering) and say how the target turned."""
     from vfmpc.control import StraightPush
     from vfmpc.eval.tasks import parse_tasks
 
@@ -721,19 +727,18 @@ def straight_turns(env: Any, task: dict[str, Any], seed: int, steps: list[float]
     push = StraightPush(parsed.designated[0].object, seed=seed)
     push.reset(env, obs, start, goals)
     yaw = env.object_pose(0)[2]
-    turned, inside = 0.0, True
+    turned, largest, inside = 0.0, 0.0, True
     for _ in range(parsed.steps):
         env.advance(push.act(env, obs))
         now = env.object_pose(0)[2]
         step = math.remainder(now - yaw, 2 * math.pi)
         turned += step
-        if steps is not None:
-            steps.append(step)
+        largest = max(largest, abs(step))
         yaw = now
         for p in parsed.designated:
             pixel = env.project(env.body_point(p.object, p.local)[None])[0]
             inside &= bool(np.all(pixel >= 1) and np.all(pixel <= IMAGE_SIZE - 2))
-    return abs(turned), inside
+    return TurnCheck(abs(turned), largest, inside)
 
 
 def _turn_point(rng: np.random.Generator, shape: str, size: list[float], kind: str) -> list[float]:
@@ -823,7 +828,7 @@ def _turn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]
                 "pusher": scene["pusher"], "objects": objects, "designated": designated,
                 "goals": [{"offset_px": [round(float(v), 3) for v in offset]}]}
         checks = [straight_turns(env, task, seed) for seed in TURN_CHECK_SEEDS]
-        if all(turned > TURN_MIN and inside for turned, inside in checks):
+        if all(c.turned > TURN_MIN and c.inside for c in checks):
             return task
 
 
@@ -876,12 +881,8 @@ def _fastturn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, 
         task = {"name": f"fast{index:02d}_{shape}_{point_kind}", "seed": index, "robot": index % 10,
                 "steps": STEPS, "pusher": scene["pusher"], "objects": objects, "designated": designated,
                 "goals": [{"offset_px": [round(float(v), 3) for v in offset]}]}
-        ok = True
-        for seed in TURN_CHECK_SEEDS:
-            steps: list[float] = []
-            turned, inside = straight_turns(env, task, seed, steps)
-            ok &= turned > FASTTURN_MIN and inside and max(abs(v) for v in steps) > FASTTURN_STEP
-        if ok:
+        checks = [straight_turns(env, task, seed) for seed in TURN_CHECK_SEEDS]
+        if all(c.turned > FASTTURN_MIN and c.inside and c.largest_step > FASTTURN_STEP for c in checks):
             return task
 
 
