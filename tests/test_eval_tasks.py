@@ -225,7 +225,7 @@ def test_builtin_suites_are_what_the_generator_writes(tmp_path):
 
 @pytest.mark.parametrize("name", ["track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune",
                                   "track_turn_tune", "track_turn", "track_hide_tune", "track_hide",
-                                  "track_fastturn_tune", "track_fastturn"])
+                                  "track_fastturn_tune", "track_fastturn", "track_rest_tune", "track_rest"])
 def test_tracking_suites_start_as_the_generator_draws_them(name):
     """The first tasks (push, hide, sweep: a ground-truth servo push checks that the rod hides
     the point) drawn again equal the committed ones (the whole suites: ``python -m
@@ -332,6 +332,37 @@ def test_the_hide_suites_push_long_navy_boxes_and_grey_Ls_away_from_the_camera_b
             assert not _unoccluded(env, task.scene(), task.seed), task.name
             count, seen_again, _ = _servo_hides(env, task.to_dict())
             assert HIDE_STEPS[0] <= count <= HIDE_STEPS[1] and seen_again, (task.name, count)
+    assert len(set(scenes)) == len(scenes)
+
+
+def test_the_rest_suites_rest_the_rod_against_dull_faces_of_every_shape(env):
+    """``track_rest_tune`` and ``track_rest``: 16 tasks each, every shape and camera, a grey or
+    dull target (saturation at most 0.35) alone, the rod's surface 0.5-2 mm from its outline
+    and over no point, two points in one task in three; the suites share no scene."""
+    import colorsys
+
+    from vfmpc.eval.make_suites import REST_GAP, hidden, outline_gap
+    from vfmpc.sim.scene import PUSHER_RADIUS
+
+    scenes = []
+    for name in ("track_rest_tune", "track_rest"):
+        suite = load_tasks(name)
+        assert len(suite.tasks) == 16 and suite.image_size == 64
+        assert {t.objects[0]["shape"] for t in suite.tasks} == {"box", "cylinder", "L", "T"}
+        assert {t.robot for t in suite.tasks} == set(range(10))
+        assert sum(len(t.designated) == 2 for t in suite.tasks) == 5
+        for task in suite.tasks:
+            target = task.objects[0]
+            assert len(task.objects) == 1, task.name
+            assert colorsys.rgb_to_hsv(*target["rgba"][:3])[1] <= 0.35, task.name
+            yaw, offset = target["yaw"], np.subtract(task.pusher, target["pos"])
+            local = np.array([[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]]) @ offset
+            gap = outline_gap(target["shape"], target["size"], local) - PUSHER_RADIUS
+            assert REST_GAP[0] - 1e-4 <= gap <= REST_GAP[1] + 1e-4, (task.name, gap)
+            scenes.append(json.dumps(task.objects, sort_keys=True))
+        for task in suite.tasks[:2]:
+            env.reset(seed=task.seed, options={"scene": task.scene()})
+            assert not any(hidden(env, [{"object": p.object, "local": list(p.local)} for p in task.designated]))
     assert len(set(scenes)) == len(scenes)
 
 

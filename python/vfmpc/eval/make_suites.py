@@ -60,6 +60,13 @@ the rod standing in front of a part of the target from the start — not over th
 render pixels around it seen — and a ground-truth servo push hiding the point for 1-3 steps
 and showing it again; three in four targets a long dark navy box (aspect 2.2-3.5, the long
 side at most 6.5 cm), the fourth a grey L with a grey L beside the push; every camera.
+``track_rest_tune`` and ``track_rest`` — 16 tasks each with the pusher rod resting against a
+dull face, drawn alike from two seeds (choose on ``track_rest_tune``, report on ``track_rest``):
+one grey or dull (greyish, dim) box, cylinder, L or T, the rod 0.5-2 mm from its outline on any
+side (touching, to the camera's eye, at 64x64), a point anywhere on the top face (half of them
+3-6 mm inside an edge), one task in three with two points on it, every camera; the goal lies
+4-8 px along the push into the object. ``--pushes still`` is their static-jitter test: a still
+scene whose rod rests against the face must give a still estimate.
 ``track_turn_tune`` and ``track_turn`` — 24 tasks each of long one-way pushes that keep turning
 the object (``vfmpc track-eval --pushes straight``), drawn alike from two seeds (choose on
 ``track_turn_tune``, report on ``track_turn``): boxes of many aspects, L, T and cylinders, every
@@ -103,7 +110,8 @@ SUITE_SEEDS = {"default": 2017, "rotate": 5017, "tune": 7017, "mixed": 9017, "mi
                "track_turn_tune": 23017, "track_turn": 25017,
                "track_hide_tune": 27017, "track_hide": 29017,
                # the same seeds drive a different generator: the draws share no scene
-               "track_fastturn_tune": 27017, "track_fastturn": 29017}
+               "track_fastturn_tune": 27017, "track_fastturn": 29017,
+               "track_rest_tune": 31017, "track_rest": 33017}
 # Suites built by _push_task (the others by _rotate_task or, the tracking suites, their own),
 # and those of them with mixed objects.
 PUSH_SUITES = ("default", "tune", "mixed", "mixed_tune")
@@ -116,10 +124,11 @@ MIXED_DISTRACTORS = (1, 2)
 MIXED_CLEARANCE = (0.02, 0.015)
 TRACK_SUITES = ("track", "track_tune", "track_occlude_tune", "track_arrive_tune", "track_early_tune",
                 "track_turn_tune", "track_turn", "track_hide_tune", "track_hide",
-                "track_fastturn_tune", "track_fastturn")
+                "track_fastturn_tune", "track_fastturn", "track_rest_tune", "track_rest")
 HIDE_SUITES = ("track_hide_tune", "track_hide")
 TURN_SUITES = ("track_turn_tune", "track_turn")
 FASTTURN_SUITES = ("track_fastturn_tune", "track_fastturn")
+REST_SUITES = ("track_rest_tune", "track_rest")
 TRACK_TASKS = 24
 OCCLUDE_TASKS = 24
 # track_arrive_tune: task i is hide or sweep (i % 2), shape TRACK_SHAPES[(i // 2) % 4], colour
@@ -160,6 +169,12 @@ FASTTURN_EDGE = (0.002, 0.005)  # metres inside the outline
 FASTTURN_ARM_END = 0.008  # metres from a bar's far end
 FASTTURN_MIN = 1.2  # radians each check push must turn the target
 FASTTURN_STEP = 0.15  # radians the fastest step of each check push must turn it
+# track_rest(_tune): task i has shape TRACK_SHAPES[i % 4], colour class REST_COLOURS[(i // 4) % 2]
+# and two points where i % 3 == 2, robot i % 10; the rod REST_GAP from the object's outline.
+REST_TASKS = 16
+REST_COLOURS = ("grey", "dull")
+REST_GAP = (0.0005, 0.002)  # metres between the rod's surface and the target's outline
+REST_POINTS_APART = 0.01  # metres at least between the two points of a two-point task
 _CLEARANCE = 0.006  # metres between the pusher rod and the object's footprint at the start
 
 
@@ -437,6 +452,8 @@ def _colour(rng: np.random.Generator, kind: str) -> np.ndarray:
             step = rng.normal(size=3)
             return np.clip(ROD_RGB + u(0.0, 0.07) * step / np.linalg.norm(step), 0.0, 1.0)
         return np.array(colorsys.hsv_to_rgb(u(0, 1), u(0.0, 0.25), u(0.75, 1.0)))
+    if kind == "dull":  # a greyish, dim colour: a faint tint of little contrast in shading
+        return np.array(colorsys.hsv_to_rgb(u(0, 1), u(0.12, 0.35), u(0.25, 0.6)))
     if kind == "navy":  # a dark, clearly blue face: the long boxes of the hide suites
         return np.array(colorsys.hsv_to_rgb(u(0.58, 0.7), u(0.5, 0.9), u(0.15, 0.35)))
     raise ValueError(f"colour: unknown colour class {kind!r}")
@@ -885,6 +902,81 @@ def _fastturn_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, 
             return task
 
 
+def outline_gap(shape: str, size: list[float], point: np.ndarray) -> float:
+    """Distance (metres) from an object-frame point to the top face's outline (0 inside)."""
+    rects = top_rectangles(shape, size)
+    point = np.asarray(point, np.float64)
+    if shape == "cylinder":
+        return max(float(np.linalg.norm(point)) - rects[0][2], 0.0)
+    return min(float(np.linalg.norm(np.maximum(np.abs(point - [cx, cy]) - [hx, hy], 0.0)))
+               for cx, cy, hx, hy in rects)
+
+
+def _resting_pusher(rng: np.random.Generator, shape: str, size: list[float], pos: np.ndarray,
+                    yaw: float) -> np.ndarray:
+    """A pusher position ``REST_GAP`` from the target's outline: on a ray in a random direction
+    from the centre of one of its parts (an L's frame origin lies off the L), where the rod's
+    surface first lies that far from every part."""
+    from vfmpc.sim.scene import PUSHER_RADIUS
+
+    rects = top_rectangles(shape, size)
+    cx, cy, _, _ = rects[int(rng.integers(len(rects)))]
+    gap = PUSHER_RADIUS + float(rng.uniform(*REST_GAP))
+    angle = float(rng.uniform(-math.pi, math.pi))
+    origin, ray = np.array([cx, cy]), np.array([math.cos(angle), math.sin(angle)])
+    lo, hi = 0.0, 0.0
+    while outline_gap(shape, size, origin + hi * ray) < gap:
+        lo, hi = hi, hi + 0.002
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if outline_gap(shape, size, origin + mid * ray) < gap else (lo, mid)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return pos + np.array([[c, -s], [s, c]]) @ (origin + hi * ray)
+
+
+def _rest_task(env: Any, rng: np.random.Generator, index: int) -> dict[str, Any]:
+    """Task ``index`` of ``track_rest`` or ``track_rest_tune`` (see the module docstring)."""
+    from vfmpc.sim import objects as lib
+    from vfmpc.sim.scene import PUSHER_LIMIT
+
+    shape = TRACK_SHAPES[index % len(TRACK_SHAPES)]
+    colour_class = REST_COLOURS[(index // len(TRACK_SHAPES)) % len(REST_COLOURS)]
+    points = 2 if index % 3 == 2 else 1
+    while True:
+        size = _size(rng, shape, elongated=False)
+        rgb = _colour(rng, colour_class)
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        pos = rng.uniform(-0.07, 0.07, 2)
+        pusher = _resting_pusher(rng, shape, size, pos, yaw)
+        if np.any(np.abs(pusher) > PUSHER_LIMIT):
+            continue
+        target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.3)),
+                                   float(rng.uniform(0.4, 1.0)))
+        objects = [_object_dict(target, pos, yaw)]
+        scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
+        try:
+            env.reset(seed=index, options={"scene": scene})
+        except ValueError:  # the object outside the bin
+            continue
+        locals_ = [_designated_point(rng, shape, size, near_edge=rng.random() < 0.5) for _ in range(points)]
+        if points == 2 and np.linalg.norm(np.subtract(*locals_)) < REST_POINTS_APART:
+            continue
+        designated = [{"object": 0, "local": p} for p in locals_]
+        # The rod rests beside the face, not over a point: its 7x7 render pixels all show the object.
+        if any(not _visible(env, 0, env.project(env.body_point(0, p["local"])[None])[0]) for p in designated):
+            continue
+        offset = _turn_goal(env, rng, designated[0]["local"], pos, pusher)
+        if offset is None:
+            continue
+        starts = [env.project(env.body_point(0, p["local"])[None])[0] for p in designated]
+        if any(np.any(s + offset < 2) or np.any(s + offset > IMAGE_SIZE - 3) for s in starts):
+            continue
+        name = f"rest{index:02d}_{shape}" + ("_two" if points == 2 else "")
+        return {"name": name, "seed": index, "robot": index % 10, "steps": STEPS, "pusher": scene["pusher"],
+                "objects": objects, "designated": designated,
+                "goals": [{"offset_px": [round(float(v), 3) for v in offset]} for _ in designated]}
+
+
 DESCRIPTIONS = {
     "default": "10 pushes of novel objects, designated pixel 4-6 px from its goal at 64x64, "
     "pusher 5-8 cm behind the object w.r.t. the goal direction (within 40 deg); "
@@ -928,6 +1020,12 @@ DESCRIPTIONS = {
     "turn each more than 1.2 rad, 0.15 rad in one step at least; generated by python -m vfmpc.eval.make_suites",
     "track_fastturn": "24 tracking tasks drawn like 'track_fastturn_tune' from another seed (choose on the tune "
     "suite); generated by python -m vfmpc.eval.make_suites",
+    "track_rest_tune": "16 tracking tasks for choosing tracker settings against the pusher rod resting against "
+    "a dull face (report on 'track_rest'): a grey or dull box, cylinder, L or T, the rod 0.5-2 mm from its "
+    "outline, one task in three with two points, every camera; --pushes still is the static-jitter test; "
+    "generated by python -m vfmpc.eval.make_suites",
+    "track_rest": "16 tracking tasks drawn like 'track_rest_tune' from another seed (held out: report once); "
+    "generated by python -m vfmpc.eval.make_suites",
     "track_occlude_tune": "24 tracking tasks for choosing tracker settings against the pusher rod "
     "(report on 'track'): hide and sweep pushes of pale targets (the near-white rod's colours) with "
     "a same-coloured distractor beside; generated by python -m vfmpc.eval.make_suites",
@@ -941,7 +1039,7 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
     env = PushEnv(image_size=IMAGE_SIZE)
     if count is None:
         count = OCCLUDE_TASKS if name == "track_occlude_tune" else HIDE_TASKS if name in HIDE_SUITES \
-            else TRACK_TASKS if name in TRACK_SUITES else 10
+            else REST_TASKS if name in REST_SUITES else TRACK_TASKS if name in TRACK_SUITES else 10
     try:
         if name in PUSH_SUITES:
             tasks = [_push_task(env, rng, i, mixed=name in MIXED_SUITES) for i in range(count)]
@@ -949,6 +1047,8 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
             tasks = [_turn_task(env, rng, i) for i in range(count)]
         elif name in FASTTURN_SUITES:
             tasks = [_fastturn_task(env, rng, i) for i in range(count)]
+        elif name in REST_SUITES:
+            tasks = [_rest_task(env, rng, i) for i in range(count)]
         elif name in TRACK_SUITES:
             tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune",
                                  arrive=name == "track_arrive_tune", early=name == "track_early_tune",

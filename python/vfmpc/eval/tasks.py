@@ -52,8 +52,8 @@ __all__ = ["Goal", "Task", "TaskSuite", "load_tasks", "parse_tasks", "BUILTIN_SU
 TASKS_DIR = Path(__file__).with_name("tasks")
 BUILTIN_SUITES = ("default", "rotate", "tune", "mixed", "mixed_tune", "track", "track_tune", "track_occlude_tune",
                   "track_arrive_tune", "track_early_tune", "track_turn_tune", "track_turn",
-                  "track_hide_tune", "track_hide",
-                  "track_fastturn_tune", "track_fastturn")
+                  "track_hide_tune", "track_hide", "track_fastturn_tune", "track_fastturn",
+                  "track_rest_tune", "track_rest")
 GOAL_TYPES = ("offset_px", "pixel", "world")
 _SUITE_FIELDS = ("image_size", "description", "tasks")
 _TASK_FIELDS = ("name", "seed", "robot", "steps", "pusher", "objects", "designated", "goals")
