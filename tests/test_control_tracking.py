@@ -322,6 +322,29 @@ def test_no_drift_on_a_static_scene():
     assert errors.max() <= 0.01, errors
 
 
+def test_a_still_scene_with_the_rod_resting_against_a_grey_face_gives_a_still_estimate():
+    """The rod pushes a grey box for five steps and stays resting against its end face,
+    standing in front of a part of it; ten identical frames follow: the estimate stays put
+    within 0.05 px (the issue's target: 0.1). Registering each update from the last estimate,
+    two fits about 0.25 px apart took turns here; only a fit agreeing clearly better than the
+    last estimate may move it on an unchanged frame region."""
+    centre0, point = np.array([120.0, 120.0]), np.array([132.0, 124.0])
+    frames, truth = [], []
+    for t in range(16):
+        centre = centre0 + min(t, 5) * np.array([-3.0, -1.5])
+        scene = _scene(centre, 0.0, colour=(100, 100, 104))
+        frames.append(_shaded_rod(scene, centre[0] + 34.0, bottom=centre[1] + 26.0))  # touching the right end
+        truth.append(_moved(point, centre0, centre, 0.0))
+    tracker = FlowTracker(TASK, size=SIZE)
+    tracker.reset_frame(frames[0], _task_pixels(truth[0]))
+    estimates = np.array([tracker.update(f) for f in frames[1:]])
+    errors = np.linalg.norm(estimates - _task_pixels(truth[-1])[None], axis=2).max(axis=1)
+    still = estimates[5:]  # after frames 6-15, all equal to frame 5
+    spread = max(np.linalg.norm(a - b, axis=1).max() for a in still for b in still)
+    assert spread <= 0.05, still
+    assert errors[5:].max() < 0.3, errors
+
+
 def test_a_point_on_the_background_warns_and_stays_put():
     frames = [_scene(np.array([100.0 + 4 * t, 100.0]), 0.0) for t in range(5)]
     tracker = FlowTracker(TASK, size=SIZE)
@@ -356,6 +379,9 @@ def test_bad_input_names_the_argument():
         FlowTracker(TASK, rod_rgb=(1.0, 2.0))
     with pytest.raises(ValueError, match="rod_rgb"):
         FlowTracker(TASK, rod_rgb="white")
+    for gain in (-0.1, 1.0, True, "small"):
+        with pytest.raises(ValueError, match="static_gain"):
+            FlowTracker(TASK, static_gain=gain)
     with pytest.raises(ValueError, match="tracker"):
         make_tracker("magic", 64)
     with pytest.raises(ValueError, match="points"):

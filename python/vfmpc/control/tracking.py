@@ -32,7 +32,11 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    must show its colour there (``_FACE_AGREEMENT``). When the match's own registration fails
    (the rod over all but the rims of a small face), the match competes unrefined. Holding
    still competes at a discount, and the track holds while nothing converges (the point
-   hidden) and registers again once the face is seen.
+   hidden) and registers again once the face is seen. Where no pixel of the face's region
+   changed since the last update (a still scene: the renderer is deterministic), the new
+   winner replaces the last estimate only if it agrees better by ``static_gain``: every
+   registration starts from the last estimate, and two fits a tenth of a pixel apart, scored
+   alike, took turns on identical frames (the rod resting against a grey face).
 3. **Round faces** (a cylinder's top) only translate: a uniformly coloured cylinder's turning
    cannot be seen, so a point off its centre is lost by as much as the cylinder turns.
 4. **Foreshortening.** The camera looks obliquely at the table, so a turn of an object is no
@@ -162,6 +166,16 @@ _ZOOM_STEP = 0.03  # largest change of a face's zoom per update (a face nearing 
 _ZOOM_SEEN = 0.85  # least share of the face and its ring an affine fit must see to teach the zoom
 _ZOOM_RANGE = (0.6, 1.6)  # zooms taken as real
 _PALETTE_BIN = 8  # RGB levels per palette bin
+# A face's region is unchanged since the last update when no pixel there (the rod's pixels not
+# of the face's colour left out) changed by more than this many RGB levels: the renderer is
+# deterministic, so a still scene gives identical frames.
+_STATIC_LEVELS = 2
+# On an unchanged region a new fit replaces the last estimate only when it agrees better by this
+# much: two fits a tenth of a pixel apart, scored alike, took turns on identical frames, because
+# each update starts its registrations from the last estimate. (Chosen on synthetic still
+# scenes with the rod resting against a grey face and on the tune suites: 1e-4 let some of them
+# jitter by 0.17 px.)
+_STATIC_GAIN = 1e-3
 # The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
 # appearance, the one thing in the scene the tracker may know beforehand.
 ROD_RGB = (0.93, 0.93, 0.9)
@@ -319,6 +333,9 @@ class FlowTracker:
     learn_shape: learn each face's foreshortening from its affine motion.
     rod_rgb: the pusher rod's colour (``ROD_RGB``, the simulator's): where the rod is seen it
         hides what lies beneath, whatever the colour of the face; ``None``: no rod known.
+    static_gain: where a face's frame region has not changed since the last update, the last
+        estimate stands unless a new fit agrees better by this much (a still scene gives a still
+        estimate); ``None``: no such rule (for comparisons).
     """
 
     def __init__(
@@ -335,6 +352,7 @@ class FlowTracker:
         refine: bool = True,
         learn_shape: bool = True,
         rod_rgb: Sequence[float] | None = ROD_RGB,
+        static_gain: float | None = _STATIC_GAIN,
     ):
         if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 8:
             raise ValueError(f"image_size: expected an int >= 8, got {image_size!r}")
@@ -346,6 +364,9 @@ class FlowTracker:
                 raise ValueError(f"{name}: expected a positive number, got {value!r}")
         if isinstance(jump_cost, bool) or not isinstance(jump_cost, (int, float)) or not jump_cost >= 0:
             raise ValueError(f"jump_cost: expected a number >= 0, got {jump_cost!r}")
+        if static_gain is not None and (isinstance(static_gain, bool) or not isinstance(static_gain, (int, float))
+                                        or not 0 <= static_gain < 1):
+            raise ValueError(f"static_gain: expected a number in [0, 1) or None, got {static_gain!r}")
         self.image_size = int(image_size)
         self.size = int(size) if size is not None else self.image_size
         self.scale = self.size / self.image_size
@@ -358,6 +379,7 @@ class FlowTracker:
         self.max_turn = float(max_turn)
         self.refine = bool(refine)
         self.learn_shape = bool(learn_shape)
+        self.static_gain = None if static_gain is None else float(static_gain)
         if rod_rgb is not None:
             rod = np.asarray(rod_rgb, np.float64) if not isinstance(rod_rgb, str) else np.zeros(0)
             if rod.shape != (3,) or not np.all((rod >= 0) & (rod <= 1)):
@@ -370,6 +392,10 @@ class FlowTracker:
         self.last_update_s = 0.0
         self._faces: list[_Face] = []
         self._anchors = np.zeros((0, 2))
+        # The frame and rod mask of the last update (or of the first frame): what a face's
+        # region is compared with.
+        self._last_frame: np.ndarray | None = None
+        self._last_rod: np.ndarray | None = None
         _size_opencv_pool()
 
     # -- frames -----------------------------------------------------------------------------
@@ -405,6 +431,8 @@ class FlowTracker:
                              f"{self.image_size}x{self.image_size} image")
         rgb = self._prepare(frame)
         lab = _lab(rgb)
+        self._last_frame = rgb.copy()
+        self._last_rod = self._rod(lab)
         self.pixels = pixels.copy()
         self._anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
         self._faces = []
@@ -487,17 +515,37 @@ class FlowTracker:
         pixels = np.empty((len(self._anchors), 2))
         if any(not f.background for f in self._faces):
             lab = _lab(frame)
-            rod = None
-            if self.rod_rgb is not None:
-                rod = _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
+            rod = self._rod(lab)
             for face in self._faces:
                 if not face.background:
                     self._follow(face, frame, lab, rod)
+            self._last_frame, self._last_rod = frame.copy(), rod
         for face in self._faces:
             pixels[face.anchors] = _apply(face.warp, self._anchors[face.anchors])[:, ::-1]
         self.pixels = rescale_pixels(pixels, self.size, self.image_size)
         self.last_update_s = time.perf_counter() - start
         return self.pixels.copy()
+
+    def _rod(self, lab: np.ndarray) -> np.ndarray | None:
+        """The pusher rod's pixels in a frame (None when no rod is known)."""
+        if self.rod_rgb is None:
+            return None
+        return _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
+
+    def _unchanged(self, face: _Face, crop: np.ndarray, channel: np.ndarray, rod: np.ndarray | None,
+                   lo: np.ndarray, hi: np.ndarray) -> bool:
+        """No pixel of the region changed by more than ``_STATIC_LEVELS`` since the last
+        update, leaving out the rod's pixels (now or then) that are not of the face's colour:
+        the rod may move beside a face that stays put (pressing on it, or drawing back), and
+        where it covers no face it says nothing of where the face is."""
+        if self._last_frame is None:
+            return False
+        before = self._last_frame[lo[1]:hi[1], lo[0]:hi[0]]
+        changed = np.abs(crop.astype(np.int16) - before.astype(np.int16)).max(axis=2) > _STATIC_LEVELS
+        if rod is not None and self._last_rod is not None:
+            rods = rod[lo[1]:hi[1], lo[0]:hi[0]] | self._last_rod[lo[1]:hi[1], lo[0]:hi[0]]
+            changed &= ~(rods & (channel < 0.5))
+        return not changed.any()
 
     def _region(self, face: _Face, warp: np.ndarray, pad: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Top-left and bottom-right corners of the frame region the warped template covers,
@@ -533,6 +581,7 @@ class FlowTracker:
         known = _known(face.palette, crop, channel, max(3, int(round(self.scale)) + 1))
         if rod is not None:
             known &= ~rod[lo[1]:hi[1], lo[0]:hi[0]]
+        unchanged = self.static_gain is not None and self._unchanged(face, crop, channel, rod, lo, hi)
         matched = self._match(face, channel, predicted, lo)
         # A round face turns unseen: it only translates.
         motion = cv2.MOTION_TRANSLATION if face.round else cv2.MOTION_EUCLIDEAN
@@ -575,6 +624,11 @@ class FlowTracker:
                 best, best_score = refined, score
         if best is not None and self.refine and not face.round:
             best = self._refine(face, channel, known, best, best_score, lo)
+        if best is not None and unchanged and self._agreement(face, channel, known, best, lo) \
+                < self._agreement(face, channel, known, face.warp, lo) + self.static_gain:
+            # Nothing changed around the face: the last estimate stands unless a fit agrees
+            # clearly better (one left unrefined as the face stopped may still be refined).
+            best = None
         if best is None:
             face.step = _IDENTITY.copy()
         else:
