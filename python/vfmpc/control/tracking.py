@@ -307,6 +307,8 @@ class _Face:
     shape: np.ndarray = field(default_factory=lambda: np.eye(2))  # foreshortening J, learnt
     shapes: list = field(default_factory=list)  # its estimates so far
     zoom: float = 1.0  # how much larger the face is seen now than at first (learnt, see _refine)
+    seen: np.ndarray | None = None  # the frame the estimate (warp) was made on
+    seen_rod: np.ndarray | None = None  # and the rod's pixels in it
 
 
 class FlowTracker:
@@ -392,10 +394,6 @@ class FlowTracker:
         self.last_update_s = 0.0
         self._faces: list[_Face] = []
         self._anchors = np.zeros((0, 2))
-        # The frame and rod mask of the last update (or of the first frame): what a face's
-        # region is compared with.
-        self._last_frame: np.ndarray | None = None
-        self._last_rod: np.ndarray | None = None
         _size_opencv_pool()
 
     # -- frames -----------------------------------------------------------------------------
@@ -431,8 +429,8 @@ class FlowTracker:
                              f"{self.image_size}x{self.image_size} image")
         rgb = self._prepare(frame)
         lab = _lab(rgb)
-        self._last_frame = rgb.copy()
-        self._last_rod = self._rod(lab)
+        rod = self._rod(lab)
+        rgb = rgb.copy()  # kept: what each face's region is compared with until its estimate moves
         self.pixels = pixels.copy()
         self._anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
         self._faces = []
@@ -442,6 +440,7 @@ class FlowTracker:
                 shared.anchors.append(i)
                 continue
             face = self._face(rgb, lab, anchor, i)
+            face.seen, face.seen_rod = rgb, rod
             if face.background:
                 warnings.warn(f"pixels[{i}]: {pixels[i].tolist()} lies on the background (no object outline "
                               "around it): it is tracked as background and stays where it is", stacklevel=2)
@@ -511,7 +510,7 @@ class FlowTracker:
     def update(self, frame: np.ndarray) -> np.ndarray:
         """Advance the track to RGB frame ``frame``; returns the new pixels (task resolution)."""
         start = time.perf_counter()
-        frame = self._prepare(frame)
+        frame = self._prepare(frame).copy()  # a face whose estimate moves keeps it (_Face.seen)
         pixels = np.empty((len(self._anchors), 2))
         if any(not f.background for f in self._faces):
             lab = _lab(frame)
@@ -519,7 +518,6 @@ class FlowTracker:
             for face in self._faces:
                 if not face.background:
                     self._follow(face, frame, lab, rod)
-            self._last_frame, self._last_rod = frame.copy(), rod
         for face in self._faces:
             pixels[face.anchors] = _apply(face.warp, self._anchors[face.anchors])[:, ::-1]
         self.pixels = rescale_pixels(pixels, self.size, self.image_size)
@@ -532,18 +530,21 @@ class FlowTracker:
             return None
         return _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
 
-    def _unchanged(self, face: _Face, crop: np.ndarray, channel: np.ndarray, rod: np.ndarray | None,
+    @staticmethod
+    def _unchanged(face: _Face, crop: np.ndarray, channel: np.ndarray, rod: np.ndarray | None,
                    lo: np.ndarray, hi: np.ndarray) -> bool:
-        """No pixel of the region changed by more than ``_STATIC_LEVELS`` since the last
-        update, leaving out the rod's pixels (now or then) that are not of the face's colour:
-        the rod may move beside a face that stays put (pressing on it, or drawing back), and
-        where it covers no face it says nothing of where the face is."""
-        if self._last_frame is None:
+        """No pixel of the region changed by more than ``_STATIC_LEVELS`` since the frame the
+        face's estimate was made on, leaving out the rod's pixels (now or then) that are not of
+        the face's colour: the rod may move beside a face that stays put (pressing on it, or
+        drawing back), and where it covers no face it says nothing of where the face is.
+        Compared with that frame, not the last one, a face creeping by less than the levels
+        an update (a low-contrast face pushed slowly) still shows its move."""
+        if face.seen is None:
             return False
-        before = self._last_frame[lo[1]:hi[1], lo[0]:hi[0]]
+        before = face.seen[lo[1]:hi[1], lo[0]:hi[0]]
         changed = np.abs(crop.astype(np.int16) - before.astype(np.int16)).max(axis=2) > _STATIC_LEVELS
-        if rod is not None and self._last_rod is not None:
-            rods = rod[lo[1]:hi[1], lo[0]:hi[0]] | self._last_rod[lo[1]:hi[1], lo[0]:hi[0]]
+        if rod is not None and face.seen_rod is not None:
+            rods = rod[lo[1]:hi[1], lo[0]:hi[0]] | face.seen_rod[lo[1]:hi[1], lo[0]:hi[0]]
             changed &= ~(rods & (channel < 0.5))
         return not changed.any()
 
@@ -634,6 +635,7 @@ class FlowTracker:
         else:
             face.step = _compose(best, _inverse(face.warp))
             face.warp = best
+            face.seen, face.seen_rod = frame, rod
 
     def _refine(self, face: _Face, channel: np.ndarray, known: np.ndarray, rigid: np.ndarray, score: float,
                 lo: np.ndarray) -> np.ndarray:
