@@ -593,47 +593,69 @@ def _servo_hides(env: Any, task: dict[str, Any]) -> tuple[int, bool, int | None]
     return count, not last, first
 
 
-def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = False,
-                arrive: bool = False, early: bool = False, hide: bool = False) -> dict[str, Any]:
-    """Task ``index`` of a tracking suite (see the module docstring); with ``hide``, of
-    ``track_hide(_tune)`` (hide pushes of long navy boxes and grey L beside grey L); with ``occlude``, of
-    ``track_occlude_tune`` (hide or sweep, a pale target, a same-coloured distractor beside);
-    with ``arrive``, of ``track_arrive_tune`` (hide or sweep, pushes spread wider); with
-    ``early``, of ``track_early_tune`` (as ``arrive``, the rod over the point within
-    ``EARLY_STEPS`` steps)."""
-    from vfmpc.sim import objects as lib
-    from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
+@dataclasses.dataclass(frozen=True)
+class _TrackPlan:
+    """What task ``index`` of a tracking suite is to be and how it is drawn (``_track_plan``)."""
 
+    kind: str  # push, hide, sweep or rotate
+    colour_class: str
+    shape: str | None  # None: drawn for each try (a two-point task turns an elongated box or a T)
+    elongated: bool
+    hide_spread: float  # degrees a hide push may turn from straight away from the camera
+    sweep_spread: float  # degrees a sweep may turn from sideways
+    goal_px: tuple[float, float]  # goal distance at 64x64
+    hide_gap: tuple[float, float]  # metres from the footprint circle to a pusher behind the object
+    sweep_run: tuple[float, float]  # metres a sweeping pusher starts before the object
+    near_edge: float  # chance that the point lies near an edge
+    twin_beside: bool = False  # a distractor of the target's colour beside the push, always
+    twin_shape: str | None = None  # of this shape (None: drawn)
+    rod_in_front: bool = False  # the rod in front of a part of the target from the start
+    hidden_by: int | None = None  # the servo's rod must be over the point within this many steps
+
+
+def _track_plan(suite: str, index: int) -> _TrackPlan:
+    """Task ``index`` of tracking suite ``suite`` (see the module docstring for what each holds)."""
+    occlude, arrive, early = suite == "track_occlude_tune", suite == "track_arrive_tune", suite == "track_early_tune"
+    wide = arrive or early
     kind = TRACK_KINDS[index % len(TRACK_KINDS)]
     colour_class = TRACK_COLOURS[(index // 4) % len(TRACK_COLOURS)]
     if occlude:
         kind, colour_class = ("hide", "sweep")[index % 2], "pale"
-    if arrive:
-        kind, colour_class = ("hide", "sweep")[index % 2], ARRIVE_COLOURS[(index // 2) % len(ARRIVE_COLOURS)]
-    if early:
-        kind, colour_class = ("hide", "sweep")[index % 2], EARLY_COLOURS[(index // 2) % len(EARLY_COLOURS)]
-    l_beside = hide and index % 4 == 3
-    if hide:
-        kind, colour_class = "hide", "grey" if l_beside else "navy"
-    wide = arrive or early
-    hide_spread, sweep_spread = (ARRIVE_HIDE_SPREAD, ARRIVE_SWEEP_SPREAD) if wide else (35.0, 20.0)
-    if hide:
-        hide_spread = HIDE_SPREAD
-    goal_px = ARRIVE_GOAL_PX if wide else (4.0, 6.0)
-    hide_gap, sweep_run = (EARLY_HIDE_GAP, EARLY_SWEEP_RUN) if early else ((0.025, 0.05), (0.05, 0.08))
+    elif wide:
+        colours = ARRIVE_COLOURS if arrive else EARLY_COLOURS
+        kind, colour_class = ("hide", "sweep")[index % 2], colours[(index // 2) % len(colours)]
+    # (occluding and arriving tasks alternate hide and sweep: each kind meets every shape)
+    shape: str | None = TRACK_SHAPES[(index // 2 if occlude or wide else index) % len(TRACK_SHAPES)]
+    plan = _TrackPlan(
+        kind=kind, colour_class=colour_class, shape=None if kind == "rotate" else shape,
+        elongated=kind == "rotate",
+        hide_spread=ARRIVE_HIDE_SPREAD if wide else 35.0, sweep_spread=ARRIVE_SWEEP_SPREAD if wide else 20.0,
+        goal_px=ARRIVE_GOAL_PX if wide else (4.0, 6.0),
+        hide_gap=EARLY_HIDE_GAP if early else (0.025, 0.05), sweep_run=EARLY_SWEEP_RUN if early else (0.05, 0.08),
+        near_edge=2 / 3 if early else 0.5, twin_beside=occlude, hidden_by=EARLY_STEPS if early else None)
+    if suite in HIDE_SUITES:  # hide pushes of long navy boxes, and of grey L beside grey L
+        l_beside = index % 4 == 3
+        plan = dataclasses.replace(plan, kind="hide", colour_class="grey" if l_beside else "navy",
+                                   shape="L" if l_beside else "box", elongated=not l_beside,
+                                   hide_spread=HIDE_SPREAD, twin_beside=l_beside,
+                                   twin_shape="L" if l_beside else None, rod_in_front=True)
+    return plan
+
+
+def _track_task(env: Any, rng: np.random.Generator, index: int, plan: _TrackPlan) -> dict[str, Any]:
+    """Task ``index`` of a tracking suite, drawn as ``plan`` says."""
+    from vfmpc.sim import objects as lib
+    from vfmpc.sim.scene import PUSHER_LIMIT, PUSHER_RADIUS
+
+    kind = plan.kind
     while True:
-        # (occluding and arriving tasks alternate hide and sweep: each kind meets every shape)
-        shape = TRACK_SHAPES[(index // 2 if occlude or wide else index) % len(TRACK_SHAPES)]
-        if kind == "rotate":
-            shape = "box" if rng.random() < 0.5 else "T"
-        if hide:
-            shape = "L" if l_beside else "box"
-        size = _size(rng, shape, elongated=kind == "rotate" or (hide and not l_beside))
-        rgb = _colour(rng, colour_class)
+        shape = plan.shape if plan.shape is not None else "box" if rng.random() < 0.5 else "T"
+        size = _size(rng, shape, elongated=plan.elongated)
+        rgb = _colour(rng, plan.colour_class)
         half = lib.footprint_half_extents(shape, np.asarray(size))
         radius = lib.footprint_radius(shape, np.asarray(size))
         yaw = float(rng.uniform(-math.pi, math.pi))
-        low_contrast_wall = colour_class == "low_contrast" and np.linalg.norm(rgb - WALL_RGB) < 0.15
+        low_contrast_wall = plan.colour_class == "low_contrast" and np.linalg.norm(rgb - WALL_RGB) < 0.15
         if low_contrast_wall:  # in front of the far wall, whose colour it nearly has
             pos = np.array([rng.uniform(-0.08, 0.08), rng.uniform(0.17 - radius - 0.045, 0.17 - radius - 0.02)])
         else:
@@ -656,32 +678,31 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
             direction = rot @ np.array([0.0, 1.0 if turn > 0 else -1.0])
         else:
             if kind == "hide":  # away from the camera (+y), the rod between it and the object
-                goal_angle = math.pi / 2 + math.radians(rng.uniform(-hide_spread, hide_spread))
+                goal_angle = math.pi / 2 + math.radians(rng.uniform(-plan.hide_spread, plan.hide_spread))
             elif kind == "sweep":  # sideways, the rod passing in front of the object
-                goal_angle = (0.0 if rng.random() < 0.5 else math.pi) + math.radians(rng.uniform(-sweep_spread,
-                                                                                                  sweep_spread))
+                goal_angle = (0.0 if rng.random() < 0.5 else math.pi) + math.radians(rng.uniform(-plan.sweep_spread,
+                                                                                                  plan.sweep_spread))
             else:
                 goal_angle = float(rng.uniform(-math.pi, math.pi))
             direction = np.array([math.cos(goal_angle), math.sin(goal_angle)])
             if kind == "sweep":
-                pusher = pos - rng.uniform(*sweep_run) * direction - np.array([0.0, radius + rng.uniform(0.015, 0.035)])
+                pusher = pos - rng.uniform(*plan.sweep_run) * direction - np.array([0.0, radius + rng.uniform(0.015, 0.035)])
             else:
                 behind_angle = goal_angle + math.radians(rng.uniform(-30.0, 30.0))
-                pusher = pos - (radius + rng.uniform(*hide_gap)) * np.array([math.cos(behind_angle), math.sin(behind_angle)])
-            locals_ = [_designated_point(rng, shape, size, near_edge=rng.random() < (2 / 3 if early else 0.5))]
+                pusher = pos - (radius + rng.uniform(*plan.hide_gap)) * np.array([math.cos(behind_angle), math.sin(behind_angle)])
+            locals_ = [_designated_point(rng, shape, size, near_edge=rng.random() < plan.near_edge)]
         if np.any(np.abs(pusher) > PUSHER_LIMIT) or _footprint_gap(pusher, pos, yaw, half) < PUSHER_RADIUS + 0.006:
             continue
         target = lib.SampledObject(shape, np.asarray(size), np.append(rgb, 1.0), float(rng.uniform(0.05, 0.3)),
                                    float(rng.uniform(0.4, 1.0)))
         objects = [_object_dict(target, pos, yaw)] + _distractors(rng, rgb, pos, radius, direction, pusher,
-                                                                  beside=occlude or l_beside,
-                                                                  beside_shape="L" if l_beside else None)
-        if (occlude or l_beside) and (len(objects) < 2 or objects[1]["rgba"] != objects[0]["rgba"]):
+                                                                  beside=plan.twin_beside,
+                                                                  beside_shape=plan.twin_shape)
+        if plan.twin_beside and (len(objects) < 2 or objects[1]["rgba"] != objects[0]["rgba"]):
             continue  # the same-coloured distractor did not fit beside the push
 
         scene = {"robot": index % 10, "pusher": [round(float(v), 4) for v in pusher], "objects": objects}
-        if hide:
-            # The rod stands in front of a part of the target from the start, but not over the point.
+        if plan.rod_in_front:  # but not over the point
             try:
                 env.reset(seed=index, options={"scene": scene})
             except ValueError:  # an object outside the bin
@@ -691,7 +712,7 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
         elif not _placed_unoccluded(env, scene, index):
             continue
         designated = [{"object": 0, "local": [round(float(v), 4) for v in p]} for p in locals_]
-        if any(hidden(env, designated)) or (hide and not _visible(env, 0, env.project(
+        if any(hidden(env, designated)) or (plan.rod_in_front and not _visible(env, 0, env.project(
                 env.body_point(0, designated[0]["local"])[None])[0])):
             continue
         starts = [env.project(env.body_point(0, p["local"])[None])[0] for p in designated]
@@ -706,7 +727,7 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
             name = f"track{index:02d}_rotate_{'ccw' if turn > 0 else 'cw'}"
         else:
             point = env.body_point(0, designated[0]["local"])
-            _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(*goal_px)))
+            _, offset = _pixel_offset_along(env, point, direction, float(rng.uniform(*plan.goal_px)))
             goals = [{"offset_px": [round(float(v), 3) for v in offset]}]
             pixels = [starts[0] + offset]
             name = f"track{index:02d}_{kind}"
@@ -718,9 +739,9 @@ def _track_task(env: Any, rng: np.random.Generator, index: int, occlude: bool = 
             count, seen_again, first = _servo_hides(env, task)
             if count == 0 or (kind == "sweep" and not seen_again):
                 continue
-            if early and first > EARLY_STEPS:
+            if plan.hidden_by is not None and first > plan.hidden_by:
                 continue
-            if hide and not (HIDE_STEPS[0] <= count <= HIDE_STEPS[1] and seen_again):
+            if plan.rod_in_front and not (HIDE_STEPS[0] <= count <= HIDE_STEPS[1] and seen_again):
                 continue
         return task
 
@@ -1051,10 +1072,7 @@ def make_suite(name: str, count: int | None = None) -> dict[str, Any]:
         elif name in REST_SUITES:
             tasks = [_rest_task(env, rng, i) for i in range(count)]
         elif name in TRACK_SUITES:
-            tasks = [_track_task(env, rng, i, occlude=name == "track_occlude_tune",
-                                 arrive=name == "track_arrive_tune", early=name == "track_early_tune",
-                                 hide=name in HIDE_SUITES)
-                     for i in range(count)]
+            tasks = [_track_task(env, rng, i, _track_plan(name, i)) for i in range(count)]
         else:
             tasks = [_rotate_task(env, rng, i) for i in range(count)]
     finally:
