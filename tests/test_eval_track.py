@@ -178,3 +178,17 @@ def test_replay_serves_only_recorded_sizes():
         track_eval.replay(parse_trackers("flow")[0].build(64), recording)
     record = track_eval.replay(parse_trackers("flow[size=128]")[0].build(64), recording)
     assert np.max(record["errors"]) <= 0.1
+
+
+def test_a_wrong_estimate_left_as_the_push_stops_is_corrected_on_the_still_frames_after(env):
+    """``track_hide_tune``'s ``track10_hide`` under the servo: the rod hides the point and the
+    estimate is 5.6 px off when the push stops; on the still frames after it, fits a pixel or
+    more away bring it back (0.09 px at the end). The still-scene rule must not hold those
+    (it held it at 3.16 px when every fit had to agree 1e-3 better, however far it moved)."""
+    from vfmpc.control import FlowTracker
+
+    suite = load_tasks("track_hide_tune")
+    task = next(t for t in suite.tasks if t.name == "track10_hide")
+    recording = track_eval.record_push(env, suite, task, "servo", 0, [256], seed=0)
+    record = track_eval.replay(FlowTracker(64), recording)
+    assert record["final"] < 0.5, record["errors"]

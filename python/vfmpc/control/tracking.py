@@ -176,6 +176,10 @@ _STATIC_LEVELS = 2
 # scenes with the rod resting against a grey face and on the tune suites: 1e-4 let some of them
 # jitter by 0.17 px.)
 _STATIC_GAIN = 1e-3
+# Only for fits moving the points less than this many task px: the fits that took turns lay a
+# fraction of a pixel apart, while a wrong estimate left as a scene stops is corrected over the
+# still updates after it by moves of a pixel or more, which the rule would freeze.
+_STATIC_MOVE = 1.0
 # The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
 # appearance, the one thing in the scene the tracker may know beforehand.
 ROD_RGB = (0.93, 0.93, 0.9)
@@ -625,10 +629,13 @@ class FlowTracker:
                 best, best_score = refined, score
         if best is not None and self.refine and not face.round:
             best = self._refine(face, channel, known, best, best_score, lo)
-        if best is not None and unchanged and self._agreement(face, channel, known, best, lo) \
+        if best is not None and unchanged \
+                and np.abs(_apply(best, anchors) - _apply(face.warp, anchors)).max() < _STATIC_MOVE * self.scale \
+                and self._agreement(face, channel, known, best, lo) \
                 < self._agreement(face, channel, known, face.warp, lo) + self.static_gain:
             # Nothing changed around the face: the last estimate stands unless a fit agrees
-            # clearly better (one left unrefined as the face stopped may still be refined).
+            # clearly better (one left unrefined as the face stopped may still be refined) or
+            # moves it a long way (a wrong estimate corrected once the scene is still).
             best = None
         if best is None:
             face.step = _IDENTITY.copy()
