@@ -162,6 +162,12 @@ _ZOOM_STEP = 0.03  # largest change of a face's zoom per update (a face nearing 
 _ZOOM_SEEN = 0.85  # least share of the face and its ring an affine fit must see to teach the zoom
 _ZOOM_RANGE = (0.6, 1.6)  # zooms taken as real
 _PALETTE_BIN = 8  # RGB levels per palette bin
+# Where the rod stands in front of the face in the first frame, the face's outline there is
+# the rod's, not the face's: that part of the template's ring is left out ("open": the face
+# goes on under the rod, unseen), so the rod moving along the face does not drag the fit.
+_OPEN_ROD_EDGES = True
+_JOIN_OVERLAP = 0.3  # least share of the shorter piece's stretch along the rod that the two share
+_JOIN_COVERED = 0.95  # least share of the strip between two pieces across the rod that the rod and they cover
 # The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
 # appearance, the one thing in the scene the tracker may know beforehand.
 ROD_RGB = (0.93, 0.93, 0.9)
@@ -405,6 +411,9 @@ class FlowTracker:
                              f"{self.image_size}x{self.image_size} image")
         rgb = self._prepare(frame)
         lab = _lab(rgb)
+        rod = None
+        if self.rod_rgb is not None and _OPEN_ROD_EDGES:
+            rod = _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
         self.pixels = pixels.copy()
         self._anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
         self._faces = []
@@ -413,7 +422,7 @@ class FlowTracker:
             if shared is not None:  # a second point on a face already followed moves with it
                 shared.anchors.append(i)
                 continue
-            face = self._face(rgb, lab, anchor, i)
+            face = self._face(rgb, lab, anchor, i, rod)
             if face.background:
                 warnings.warn(f"pixels[{i}]: {pixels[i].tolist()} lies on the background (no object outline "
                               "around it): it is tracked as background and stays where it is", stacklevel=2)
@@ -433,8 +442,11 @@ class FlowTracker:
             return np.zeros_like(similar)
         return labels == int(np.argmax(counts))
 
-    def _face(self, rgb: np.ndarray, lab: np.ndarray, anchor: np.ndarray, index: int) -> _Face:
-        """The face under ``anchor`` (the same-coloured region around it) and its template."""
+    def _face(self, rgb: np.ndarray, lab: np.ndarray, anchor: np.ndarray, index: int,
+              rod: np.ndarray | None = None) -> _Face:
+        """The face under ``anchor`` (the same-coloured region around it) and its template;
+        where the first frame's ``rod`` (bool [size, size]) borders the face, the template's
+        support stops at the face (see ``_open_edges``)."""
         size, scale = self.size, self.scale
         radius = self.radius * scale
         ys, xs = np.mgrid[0:size, 0:size]
@@ -459,6 +471,11 @@ class FlowTracker:
         background = bool(face[rim].mean() > 0.25) if face.any() else True
         if face.sum() < 4:
             face = anchor_disk
+        joined = False
+        if rod is not None and not background and not rod[r, c]:
+            across = self._across_rod(face, (distance <= tolerance) & near & ~rim, rod, blend, xs, ys)
+            if across is not None:
+                face, joined = across, True
         round_face = False
         contours, _ = cv2.findContours(face.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         outline = max(contours, key=cv2.contourArea) if contours else None
@@ -474,10 +491,73 @@ class FlowTracker:
         y0, y1 = max(ys_s.min() - 2, 0), min(ys_s.max() + 3, size)
         channel_scale = max(contrast, 2.0 * tolerance)
         template = _face_channel(lab[y0:y1, x0:x1], seed, channel_scale)
+        if joined:
+            self._open_edges(template, support, rod, face, anchor_disk, (x0, y0, x1, y1), blend)
         return _Face([index], seed.astype(np.float32), channel_scale, template, np.array([x0, y0], np.float64),
                      np.ascontiguousarray(support[y0:y1, x0:x1]), face,
                      np.array([xs[face].mean(), ys[face].mean()], np.float64), background, round_face,
                      _palette(rgb[y0:y1, x0:x1]))
+
+    def _across_rod(self, face: np.ndarray, same: np.ndarray, rod: np.ndarray, blend: int, xs: np.ndarray,
+                    ys: np.ndarray) -> np.ndarray | None:
+        """The face joined with the pieces of it seen beyond the rod, where the rod stands in
+        front of it in the first frame and splits it; None where nothing says so.
+
+        A piece is joined when it has the face's colour (``same``), touches the rod's other
+        side along the same stretch of the rod as the face touches this side (a rigid face
+        under a band: its two parts meet the band over one stretch), and the strip between
+        them across the rod is all rod — a strip of table or of another colour between
+        them is a gap between two objects. The strip under the rod joins the face."""
+        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
+        reach = cv2.dilate(grown.astype(np.uint8), np.ones((2 * blend + 3,) * 2, np.uint8)) > 0
+        face_contact = face & reach
+        least = 2.0 * self.scale  # render px of contact that count as a touch
+        if face_contact.sum() < least:
+            return None
+        around = cv2.dilate(face.astype(np.uint8), np.ones((int(8 * self.scale) | 1,) * 2, np.uint8)) > 0
+        rod_near = np.column_stack([xs[grown & around], ys[grown & around]]).astype(np.float32)
+        if len(rod_near) < 10:
+            return None
+        vx, vy, x0, y0 = cv2.fitLine(rod_near, cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        along = (xs - x0) * vx + (ys - y0) * vy  # along the rod's axis
+        across = (ys - y0) * vx - (xs - x0) * vy  # across it, 0 on the axis
+        face_side = float(np.median(across[face_contact]))
+        face_lo, face_hi = np.percentile(along[face_contact], [5, 95])
+        count, labels = cv2.connectedComponents((same & ~face & ~grown).astype(np.uint8), connectivity=4)
+        joined = face.copy()
+        for k in range(1, count):
+            piece = labels == k
+            contact = piece & reach
+            if contact.sum() < least:
+                continue
+            piece_side = float(np.median(across[contact]))
+            if piece_side * face_side >= 0:  # on the face's own side of the rod: no split
+                continue
+            piece_lo, piece_hi = np.percentile(along[contact], [5, 95])
+            lo, hi = max(face_lo, piece_lo), min(face_hi, piece_hi)
+            if hi - lo < max(least, _JOIN_OVERLAP * min(face_hi - face_lo, piece_hi - piece_lo)):
+                continue
+            strip = (along >= lo) & (along <= hi) & (across >= min(face_side, piece_side)) \
+                & (across <= max(face_side, piece_side))
+            if not strip.any() or (grown | face | piece)[strip].mean() < _JOIN_COVERED:
+                continue
+            joined |= piece | (strip & grown)
+        return joined if joined.sum() > face.sum() else None
+
+    @staticmethod
+    def _open_edges(template: np.ndarray, support: np.ndarray, rod: np.ndarray, face: np.ndarray,
+                    anchor_disk: np.ndarray, box: tuple[int, int, int, int], blend: int) -> None:
+        """Where the rod stands in front of the face in the first frame, cut the rod and the
+        blend along it out of the support (in place) and fill the template there from the
+        face (``cv2.inpaint``): the face goes on unseen under the rod, so the rod's outline
+        is no edge of the face, and ECC's pre-smoothing must not see it either."""
+        x0, y0, x1, y1 = box
+        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
+        cut = grown[y0:y1, x0:x1] & ~anchor_disk[y0:y1, x0:x1] & (support[y0:y1, x0:x1] > 0)
+        if not cut.any():
+            return
+        support[y0:y1, x0:x1][cut] = 0
+        template[:] = cv2.inpaint(template, cut.astype(np.uint8), 3, cv2.INPAINT_TELEA)
 
     # -- tracking ---------------------------------------------------------------------------
     def update(self, frame: np.ndarray) -> np.ndarray:
