@@ -277,6 +277,56 @@ def test_a_small_face_the_rod_arrives_over_as_it_starts_moving_is_followed(colou
     assert errors[-3:].max() < 0.2, errors
 
 
+def _box_split_by_the_rod(slide: float, turn: float, twin_gap: float | None = None):
+    """A navy box pushed away from the camera (up the image) with the rod standing in front
+    of it from the first frame, splitting its face, the rod sliding ``slide`` px a step along
+    the box as it turns ``turn`` degrees a step. With ``twin_gap``, two boxes instead, the
+    rod over the first one's end and the second ``twin_gap`` px beyond it."""
+    colour = (30, 45, 110)
+    centre0 = np.array([128.0, 140.0])
+    point = centre0 + np.array([-14.0, 2.0])
+    frames, truth = [], []
+    for t in range(12):
+        step = min(t, 9)
+        centre = centre0 + step * np.array([0.0, -2.5])
+        angle = np.radians(turn * step)
+        truth.append(_moved(point, centre0, centre, angle))
+        rod_x = centre[0] + 4.0 + slide * step
+        if twin_gap is None:
+            scene = _scene(centre, angle, colour=colour)
+        else:
+            canvas = np.full((SIZE * SUPER, SIZE * SUPER, 3), BACKGROUND, np.uint8)
+            ends = (centre[0] - 24.0, rod_x - 5.0, rod_x - 5.0 + twin_gap, centre[0] + 40.0)
+            _draw_object(canvas, [_box(np.array([(a + b) / 2, centre[1]]), ((b - a) / 2, 12.0), 0.0)
+                                  for a, b in (ends[:2], ends[2:])], colour)
+            scene = _to_frame(canvas)
+        frames.append(_shaded_rod(scene, rod_x, half_width=8.0, bottom=centre[1] + 24.0))
+    return frames, truth
+
+
+@pytest.mark.parametrize("slide,turn", [(1.5, 1.0), (2.0, -1.0)])
+def test_a_face_the_rod_splits_from_the_first_frame_is_followed(slide, turn):
+    """The rod stands in front of a box from the first frame, splitting its face, and pushes
+    it away from the camera while sliding along it: the face is joined across the rod, and
+    every step stays within 0.5 px. (A template of the seen part only, its ring along the
+    rod's outline, slid along the box with the rod: 3.9 and 5.2 px here.)"""
+    frames, truth = _box_split_by_the_rod(slide, turn)
+    errors = _run(frames, truth)
+    assert errors.max() <= 0.5, errors
+
+
+def test_two_boxes_with_table_between_them_under_the_rod_are_not_joined():
+    """Two boxes of one colour either side of the rod, a strip of table between them that the
+    rod does not cover: the point's face stays the box it lies on; with no table between them
+    (a box split by the rod as far as a camera can tell) it is joined across the rod."""
+    for gap, joined in ((24.0, False), (8.0, True)):  # 11 px of table beyond the rod; none
+        frames, truth = _box_split_by_the_rod(0.0, 0.0, twin_gap=gap)
+        tracker = FlowTracker(TASK, size=SIZE)
+        tracker.reset_frame(frames[0], _task_pixels(truth[0]))
+        face = tracker._faces[0].mask
+        assert bool(face[:, 141:].any()) == joined, gap
+
+
 def test_the_rod_mask_takes_the_shaded_rod_and_no_face():
     """The rod is the region of its colour, shaded, reaching the image's border; a face of
     the rod's colour lit from above, a dark grey object and the table are not rod."""
