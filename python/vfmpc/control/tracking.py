@@ -13,7 +13,11 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    distance within a tolerance set from the contrast to what surrounds it, so low-contrast
    objects get a tight one). Its template is a *face channel* — 1 at the face's colour,
    falling linearly with the colour distance — over the face and a ring around it: the
-   shading of flat faces is uniform, so the face's outline is what registers it.
+   shading of flat faces is uniform, so the face's outline is what registers it. Where the
+   rod stands in front of the face in the first frame and splits it, the piece seen beyond
+   the rod joins the face when the two meet the rod over a shared stretch of it and the
+   strip between them is all rod (no table between: two objects); the rod is then cut out
+   of the template's support, so its outline is no edge of the face (``_across_rod``).
 2. **Each update**, around the last estimate moved by the last step's motion: template
    matching finds the face again after a fast move; OpenCV's ECC (``cv2.findTransformECC``)
    registers the template from the prediction (also turned 20° either way: a fast turn), the
@@ -162,10 +166,10 @@ _ZOOM_STEP = 0.03  # largest change of a face's zoom per update (a face nearing 
 _ZOOM_SEEN = 0.85  # least share of the face and its ring an affine fit must see to teach the zoom
 _ZOOM_RANGE = (0.6, 1.6)  # zooms taken as real
 _PALETTE_BIN = 8  # RGB levels per palette bin
-# Where the rod stands in front of the face in the first frame, the face's outline there is
-# the rod's, not the face's: that part of the template's ring is left out ("open": the face
-# goes on under the rod, unseen), so the rod moving along the face does not drag the fit.
-_OPEN_ROD_EDGES = True
+# Where the rod stands in front of a face in the first frame and splits it, the face is
+# joined across the rod and the rod's outline left out of its template (``_across_rod``):
+# the face goes on unseen under the rod, so the rod moving along it does not drag the fit.
+_JOIN_ACROSS_ROD = True
 _JOIN_OVERLAP = 0.3  # least share of the shorter piece's stretch along the rod that the two share
 _JOIN_COVERED = 0.95  # least share of the strip between two pieces across the rod that the rod and they cover
 # The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
@@ -412,7 +416,7 @@ class FlowTracker:
         rgb = self._prepare(frame)
         lab = _lab(rgb)
         rod = None
-        if self.rod_rgb is not None and _OPEN_ROD_EDGES:
+        if self.rod_rgb is not None and _JOIN_ACROSS_ROD:
             rod = _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
         self.pixels = pixels.copy()
         self._anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
@@ -445,8 +449,8 @@ class FlowTracker:
     def _face(self, rgb: np.ndarray, lab: np.ndarray, anchor: np.ndarray, index: int,
               rod: np.ndarray | None = None) -> _Face:
         """The face under ``anchor`` (the same-coloured region around it) and its template;
-        where the first frame's ``rod`` (bool [size, size]) borders the face, the template's
-        support stops at the face (see ``_open_edges``)."""
+        where the first frame's ``rod`` (bool [size, size]) splits the face, joined across
+        it (``_across_rod``) and the rod cut out of the template (``_open_edges``)."""
         size, scale = self.size, self.scale
         radius = self.radius * scale
         ys, xs = np.mgrid[0:size, 0:size]
@@ -492,7 +496,7 @@ class FlowTracker:
         channel_scale = max(contrast, 2.0 * tolerance)
         template = _face_channel(lab[y0:y1, x0:x1], seed, channel_scale)
         if joined:
-            self._open_edges(template, support, rod, face, anchor_disk, (x0, y0, x1, y1), blend)
+            self._open_edges(template, support, rod, anchor_disk, (x0, y0, x1, y1), blend)
         return _Face([index], seed.astype(np.float32), channel_scale, template, np.array([x0, y0], np.float64),
                      np.ascontiguousarray(support[y0:y1, x0:x1]), face,
                      np.array([xs[face].mean(), ys[face].mean()], np.float64), background, round_face,
@@ -545,9 +549,9 @@ class FlowTracker:
         return joined if joined.sum() > face.sum() else None
 
     @staticmethod
-    def _open_edges(template: np.ndarray, support: np.ndarray, rod: np.ndarray, face: np.ndarray,
-                    anchor_disk: np.ndarray, box: tuple[int, int, int, int], blend: int) -> None:
-        """Where the rod stands in front of the face in the first frame, cut the rod and the
+    def _open_edges(template: np.ndarray, support: np.ndarray, rod: np.ndarray, anchor_disk: np.ndarray,
+                    box: tuple[int, int, int, int], blend: int) -> None:
+        """For a face the rod stands in front of in the first frame: cut the rod and the
         blend along it out of the support (in place) and fill the template there from the
         face (``cv2.inpaint``): the face goes on unseen under the rod, so the rod's outline
         is no edge of the face, and ECC's pre-smoothing must not see it either."""
