@@ -327,6 +327,49 @@ def test_two_boxes_with_table_between_them_under_the_rod_are_not_joined():
         assert bool(face[:, 141:].any()) == joined, gap
 
 
+def _box_end_under_the_rod(twin: bool = False):
+    """A navy box pushed away from the camera with the rod over its left end from the first
+    frame, sliding 1 px a step off that end (the end revealed as the box goes on); with
+    ``twin``, a box of its size and colour lies still 40 px below it."""
+    colour = (30, 45, 110)
+    centre0 = np.array([128.0, 140.0])
+    point = centre0 + np.array([-6.0, 2.0])
+    frames, truth = [], []
+    for t in range(12):
+        centre = centre0 + min(t, 9) * np.array([0.0, -2.5])
+        truth.append(_moved(point, centre0, centre, 0.0))
+        canvas = np.full((SIZE * SUPER, SIZE * SUPER, 3), BACKGROUND, np.uint8)
+        _draw_object(canvas, [_box(centre, (24.0, 12.0), 0.0)] + ([_box(centre0 + [0.0, 40.0], (24.0, 12.0), 0.0)]
+                                                                  if twin else []), colour)
+        scene = _to_frame(canvas)
+        frames.append(_shaded_rod(scene, centre[0] - 20.0 - min(t, 9), half_width=8.0, bottom=centre[1] + 24.0))
+    return frames, truth
+
+
+def test_the_end_of_a_face_the_rod_stands_over_from_the_first_frame_does_not_drag_it():
+    """The rod stands over the end of a box from the first frame and slides off it as it
+    pushes the box away: the face's colour seen where the rod stood is the face, not a misfit,
+    and the estimate stays within 0.75 px. (Taken for a misfit, it dragged the estimate
+    along with the rod: 1.9 px here.)"""
+    frames, truth = _box_end_under_the_rod()
+    errors = _run(frames, truth)
+    assert errors.max() <= 0.75, errors
+    assert errors[-3:].max() <= 0.25, errors
+
+
+def test_the_ring_under_the_rod_stays_closed_beside_a_twin_of_the_face_s_colour():
+    """With a box of the face's size and colour near, the ring under the rod is kept as it
+    is (a template open on that side slid onto such a twin as the rod hid the face);
+    without, it is marked."""
+    from vfmpc.control.tracking import _ROD_RING
+
+    for twin in (False, True):
+        frames, truth = _box_end_under_the_rod(twin)
+        tracker = FlowTracker(TASK, size=SIZE)
+        tracker.reset_frame(frames[0], _task_pixels(truth[0]))
+        assert bool((tracker._faces[0].support == _ROD_RING).any()) != twin, twin
+
+
 def test_the_rod_mask_takes_the_shaded_rod_and_no_face():
     """The rod is the region of its colour, shaded, reaching the image's border; a face of
     the rod's colour lit from above, a dark grey object and the table are not rod."""

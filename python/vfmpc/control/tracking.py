@@ -18,6 +18,10 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    the rod joins the face when the two meet the rod over a shared stretch of it and the
    strip between them is all rod (no table between: two objects); the rod is then cut out
    of the template's support, so its outline is no edge of the face (``_across_rod``).
+   Beside a face the rod does not split (the rod over its end), the template's ring under
+   the rod stays, but the face's colour seen there later counts as hidden (the face
+   revealed), not as a misfit — unless a region of the face's colour lies near (a twin the
+   template open on that side could slide onto) (``_rod_ring``).
 2. **Each update**, around the last estimate moved by the last step's motion: template
    matching finds the face again after a fast move; OpenCV's ECC (``cv2.findTransformECC``)
    registers the template from the prediction (also turned 20° either way: a fast turn), the
@@ -166,12 +170,18 @@ _ZOOM_STEP = 0.03  # largest change of a face's zoom per update (a face nearing 
 _ZOOM_SEEN = 0.85  # least share of the face and its ring an affine fit must see to teach the zoom
 _ZOOM_RANGE = (0.6, 1.6)  # zooms taken as real
 _PALETTE_BIN = 8  # RGB levels per palette bin
-# Where the rod stands in front of a face in the first frame and splits it, the face is
-# joined across the rod and the rod's outline left out of its template (``_across_rod``):
-# the face goes on unseen under the rod, so the rod moving along it does not drag the fit.
-_JOIN_ACROSS_ROD = True
+# Where the rod stands in front of a face in the first frame, the face goes on unseen under
+# it, so the rod's outline there is no edge of the face: a face the rod splits is joined
+# across it (``_across_rod``), and beside one it does not split the ring under the rod takes
+# the face's colour seen there later for the face (``_rod_ring``). False: neither.
+_FIRST_FRAME_ROD = True
 _JOIN_OVERLAP = 0.3  # least share of the shorter piece's stretch along the rod that the two share
 _JOIN_COVERED = 0.95  # least share of the strip between two pieces across the rod that the rod and they cover
+# The support's value for its ring pixels under the rod in the first frame, beside a face the
+# rod does not split (``_rod_ring``); and the least size, as a share of the face's, of other
+# regions of the face's colour near it that keeps that ring as it is (a twin nearby).
+_ROD_RING = 2
+_TWIN_SHARE = 0.75
 # The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
 # appearance, the one thing in the scene the tracker may know beforehand.
 ROD_RGB = (0.93, 0.93, 0.9)
@@ -292,7 +302,7 @@ class _Face:
     scale: float  # Lab distance at which the face channel reaches 0
     template: np.ndarray  # float32 [h, w]: the face channel around the face, first frame
     origin: np.ndarray  # (x, y) of the template's top-left pixel in the first frame
-    support: np.ndarray  # uint8 [h, w]: the face and a ring around it
+    support: np.ndarray  # uint8 [h, w]: the face and a ring around it (_ROD_RING where the rod stood)
     mask: np.ndarray  # bool [size, size]: the face in the first frame
     centre: np.ndarray  # (x, y) of the face's centroid in the first frame
     background: bool  # no object outline around the point: held still
@@ -416,7 +426,7 @@ class FlowTracker:
         rgb = self._prepare(frame)
         lab = _lab(rgb)
         rod = None
-        if self.rod_rgb is not None and _JOIN_ACROSS_ROD:
+        if self.rod_rgb is not None and _FIRST_FRAME_ROD:
             rod = _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
         self.pixels = pixels.copy()
         self._anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
@@ -497,6 +507,8 @@ class FlowTracker:
         template = _face_channel(lab[y0:y1, x0:x1], seed, channel_scale)
         if joined:
             self._open_edges(template, support, rod, anchor_disk, (x0, y0, x1, y1), blend)
+        elif rod is not None and not background and not rod[r, c]:
+            self._rod_ring(support, rod, face, anchor_disk, (distance <= tolerance) & near & ~rim, blend)
         return _Face([index], seed.astype(np.float32), channel_scale, template, np.array([x0, y0], np.float64),
                      np.ascontiguousarray(support[y0:y1, x0:x1]), face,
                      np.array([xs[face].mean(), ys[face].mean()], np.float64), background, round_face,
@@ -547,6 +559,20 @@ class FlowTracker:
                 continue
             joined |= piece | (strip & grown)
         return joined if joined.sum() > face.sum() else None
+
+    @staticmethod
+    def _rod_ring(support: np.ndarray, rod: np.ndarray, face: np.ndarray, anchor_disk: np.ndarray,
+                  same: np.ndarray, blend: int) -> None:
+        """Mark (in place, as ``_ROD_RING``) the support's ring pixels that the rod covers in
+        the first frame: the face may go on under the rod there (the rod over its end), so
+        where the face's colour is seen there later it counts as hidden, not as a misfit,
+        while the table seen there still agrees with the ring. Not where another region of
+        the face's colour (``same``) lies near (``_TWIN_SHARE``): a template open on one side
+        slides onto a twin of its colour as the rod hides the face."""
+        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
+        if (same & ~face & ~grown).sum() >= _TWIN_SHARE * face.sum():
+            return
+        support[grown & (support > 0) & ~face & ~anchor_disk] = _ROD_RING
 
     @staticmethod
     def _open_edges(template: np.ndarray, support: np.ndarray, rod: np.ndarray, anchor_disk: np.ndarray,
@@ -728,6 +754,7 @@ class FlowTracker:
         visible = cv2.warpAffine(known.astype(np.uint8), local, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=1) > 0
         support = face.support > 0
+        visible &= ~((face.support == _ROD_RING) & (seen > 0.5))  # see _rod_ring
         agree = np.clip(1.0 - np.abs(seen - face.template) / self.occlusion, 0.0, 1.0)
         score = float(np.where(visible, agree, _HIDDEN_AGREEMENT)[support].mean())
         if not outline:
@@ -840,7 +867,9 @@ class FlowTracker:
         object of the face's colour come close); None when too little is seen or it fails."""
         shape = (channel.shape[1], channel.shape[0])
         expected = cv2.warpAffine(template, local, shape, flags=cv2.INTER_LINEAR)
-        placed = cv2.warpAffine(support, local, shape, flags=cv2.INTER_NEAREST) > 0
+        placed_values = cv2.warpAffine(support, local, shape, flags=cv2.INTER_NEAREST)
+        # The face's colour where the rod stood beside the face at first: the face, unseen then.
+        placed = (placed_values > 0) & ~((placed_values == _ROD_RING) & (channel > 0.5))
         # An occluder hides the face; around the face it is "not the face", as expected.
         placed &= known | (expected < 0.5)
         mask = placed
