@@ -40,7 +40,11 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    must show its colour there (``_FACE_AGREEMENT``). When the match's own registration fails
    (the rod over all but the rims of a small face), the match competes unrefined. Holding
    still competes at a discount, and the track holds while nothing converges (the point
-   hidden) and registers again once the face is seen.
+   hidden) and registers again once the face is seen. Where no pixel of the face's region
+   changed since the last update (a still scene: the renderer is deterministic), the new
+   winner replaces the last estimate only if it agrees better by ``static_gain``: every
+   registration starts from the last estimate, and two fits a tenth of a pixel apart, scored
+   alike, took turns on identical frames (the rod resting against a grey face).
 3. **Round faces** (a cylinder's top) only translate: a uniformly coloured cylinder's turning
    cannot be seen, so a point off its centre is lost by as much as the cylinder turns.
 4. **Foreshortening.** The camera looks obliquely at the table, so a turn of an object is no
@@ -182,6 +186,16 @@ _JOIN_COVERED = 0.95  # least share of the strip between two pieces across the r
 # regions of the face's colour near it that keeps that ring as it is (a twin nearby).
 _ROD_RING = 2
 _TWIN_SHARE = 0.75
+# A face's region is unchanged since the last update when no pixel there (the rod's pixels not
+# of the face's colour left out) changed by more than this many RGB levels: the renderer is
+# deterministic, so a still scene gives identical frames.
+_STATIC_LEVELS = 2
+# On an unchanged region a new fit replaces the last estimate only when it agrees better by this
+# much: two fits a tenth of a pixel apart, scored alike, took turns on identical frames, because
+# each update starts its registrations from the last estimate. (Chosen on synthetic still
+# scenes with the rod resting against a grey face and on the tune suites: 1e-4 let some of them
+# jitter by 0.17 px.)
+_STATIC_GAIN = 1e-3
 # The pusher rod (rgba of ``pusher_rod`` in sim/assets/push_scene.xml): the robot's own
 # appearance, the one thing in the scene the tracker may know beforehand.
 ROD_RGB = (0.93, 0.93, 0.9)
@@ -313,6 +327,8 @@ class _Face:
     shape: np.ndarray = field(default_factory=lambda: np.eye(2))  # foreshortening J, learnt
     shapes: list = field(default_factory=list)  # its estimates so far
     zoom: float = 1.0  # how much larger the face is seen now than at first (learnt, see _refine)
+    seen: np.ndarray | None = None  # the frame the estimate (warp) was made on
+    seen_rod: np.ndarray | None = None  # and the rod's pixels in it
 
 
 class FlowTracker:
@@ -339,6 +355,9 @@ class FlowTracker:
     learn_shape: learn each face's foreshortening from its affine motion.
     rod_rgb: the pusher rod's colour (``ROD_RGB``, the simulator's): where the rod is seen it
         hides what lies beneath, whatever the colour of the face; ``None``: no rod known.
+    static_gain: where a face's frame region has not changed since the last update, the last
+        estimate stands unless a new fit agrees better by this much (a still scene gives a still
+        estimate); ``None``: no such rule (for comparisons).
     """
 
     def __init__(
@@ -355,6 +374,7 @@ class FlowTracker:
         refine: bool = True,
         learn_shape: bool = True,
         rod_rgb: Sequence[float] | None = ROD_RGB,
+        static_gain: float | None = _STATIC_GAIN,
     ):
         if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 8:
             raise ValueError(f"image_size: expected an int >= 8, got {image_size!r}")
@@ -366,6 +386,9 @@ class FlowTracker:
                 raise ValueError(f"{name}: expected a positive number, got {value!r}")
         if isinstance(jump_cost, bool) or not isinstance(jump_cost, (int, float)) or not jump_cost >= 0:
             raise ValueError(f"jump_cost: expected a number >= 0, got {jump_cost!r}")
+        if static_gain is not None and (isinstance(static_gain, bool) or not isinstance(static_gain, (int, float))
+                                        or not 0 <= static_gain < 1):
+            raise ValueError(f"static_gain: expected a number in [0, 1) or None, got {static_gain!r}")
         self.image_size = int(image_size)
         self.size = int(size) if size is not None else self.image_size
         self.scale = self.size / self.image_size
@@ -378,6 +401,7 @@ class FlowTracker:
         self.max_turn = float(max_turn)
         self.refine = bool(refine)
         self.learn_shape = bool(learn_shape)
+        self.static_gain = None if static_gain is None else float(static_gain)
         if rod_rgb is not None:
             rod = np.asarray(rod_rgb, np.float64) if not isinstance(rod_rgb, str) else np.zeros(0)
             if rod.shape != (3,) or not np.all((rod >= 0) & (rod <= 1)):
@@ -425,9 +449,8 @@ class FlowTracker:
                              f"{self.image_size}x{self.image_size} image")
         rgb = self._prepare(frame)
         lab = _lab(rgb)
-        rod = None
-        if self.rod_rgb is not None and _FIRST_FRAME_ROD:
-            rod = _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
+        rod = self._rod(lab)
+        rgb = rgb.copy()  # kept: what each face's region is compared with until its estimate moves
         self.pixels = pixels.copy()
         self._anchors = rescale_pixels(pixels, self.image_size, self.size)[:, ::-1]  # (x, y)
         self._faces = []
@@ -436,7 +459,8 @@ class FlowTracker:
             if shared is not None:  # a second point on a face already followed moves with it
                 shared.anchors.append(i)
                 continue
-            face = self._face(rgb, lab, anchor, i, rod)
+            face = self._face(rgb, lab, anchor, i, rod if _FIRST_FRAME_ROD else None)
+            face.seen, face.seen_rod = rgb, rod
             if face.background:
                 warnings.warn(f"pixels[{i}]: {pixels[i].tolist()} lies on the background (no object outline "
                               "around it): it is tracked as background and stays where it is", stacklevel=2)
@@ -593,13 +617,11 @@ class FlowTracker:
     def update(self, frame: np.ndarray) -> np.ndarray:
         """Advance the track to RGB frame ``frame``; returns the new pixels (task resolution)."""
         start = time.perf_counter()
-        frame = self._prepare(frame)
+        frame = self._prepare(frame).copy()  # a face whose estimate moves keeps it (_Face.seen)
         pixels = np.empty((len(self._anchors), 2))
         if any(not f.background for f in self._faces):
             lab = _lab(frame)
-            rod = None
-            if self.rod_rgb is not None:
-                rod = _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
+            rod = self._rod(lab)
             for face in self._faces:
                 if not face.background:
                     self._follow(face, frame, lab, rod)
@@ -608,6 +630,30 @@ class FlowTracker:
         self.pixels = rescale_pixels(pixels, self.size, self.image_size)
         self.last_update_s = time.perf_counter() - start
         return self.pixels.copy()
+
+    def _rod(self, lab: np.ndarray) -> np.ndarray | None:
+        """The pusher rod's pixels in a frame (None when no rod is known)."""
+        if self.rod_rgb is None:
+            return None
+        return _rod_mask(lab, self._rod_chroma, max(1, int(round(self.scale / 2))))
+
+    @staticmethod
+    def _unchanged(face: _Face, crop: np.ndarray, channel: np.ndarray, rod: np.ndarray | None,
+                   lo: np.ndarray, hi: np.ndarray) -> bool:
+        """No pixel of the region changed by more than ``_STATIC_LEVELS`` since the frame the
+        face's estimate was made on, leaving out the rod's pixels (now or then) that are not of
+        the face's colour: the rod may move beside a face that stays put (pressing on it, or
+        drawing back), and where it covers no face it says nothing of where the face is.
+        Compared with that frame, not the last one, a face creeping by less than the levels
+        an update (a low-contrast face pushed slowly) still shows its move."""
+        if face.seen is None:
+            return False
+        before = face.seen[lo[1]:hi[1], lo[0]:hi[0]]
+        changed = np.abs(crop.astype(np.int16) - before.astype(np.int16)).max(axis=2) > _STATIC_LEVELS
+        if rod is not None and face.seen_rod is not None:
+            rods = rod[lo[1]:hi[1], lo[0]:hi[0]] | face.seen_rod[lo[1]:hi[1], lo[0]:hi[0]]
+            changed &= ~(rods & (channel < 0.5))
+        return not changed.any()
 
     def _region(self, face: _Face, warp: np.ndarray, pad: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Top-left and bottom-right corners of the frame region the warped template covers,
@@ -643,6 +689,7 @@ class FlowTracker:
         known = _known(face.palette, crop, channel, max(3, int(round(self.scale)) + 1))
         if rod is not None:
             known &= ~rod[lo[1]:hi[1], lo[0]:hi[0]]
+        unchanged = self.static_gain is not None and self._unchanged(face, crop, channel, rod, lo, hi)
         matched = self._match(face, channel, predicted, lo)
         # A round face turns unseen: it only translates.
         motion = cv2.MOTION_TRANSLATION if face.round else cv2.MOTION_EUCLIDEAN
@@ -685,11 +732,17 @@ class FlowTracker:
                 best, best_score = refined, score
         if best is not None and self.refine and not face.round:
             best = self._refine(face, channel, known, best, best_score, lo)
+        if best is not None and unchanged and self._agreement(face, channel, known, best, lo) \
+                < self._agreement(face, channel, known, face.warp, lo) + self.static_gain:
+            # Nothing changed around the face: the last estimate stands unless a fit agrees
+            # clearly better (one left unrefined as the face stopped may still be refined).
+            best = None
         if best is None:
             face.step = _IDENTITY.copy()
         else:
             face.step = _compose(best, _inverse(face.warp))
             face.warp = best
+            face.seen, face.seen_rod = frame, rod
 
     def _refine(self, face: _Face, channel: np.ndarray, known: np.ndarray, rigid: np.ndarray, score: float,
                 lo: np.ndarray) -> np.ndarray:
