@@ -13,7 +13,15 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    distance within a tolerance set from the contrast to what surrounds it, so low-contrast
    objects get a tight one). Its template is a *face channel* — 1 at the face's colour,
    falling linearly with the colour distance — over the face and a ring around it: the
-   shading of flat faces is uniform, so the face's outline is what registers it.
+   shading of flat faces is uniform, so the face's outline is what registers it. Where the
+   rod stands in front of the face in the first frame and splits it, the piece seen beyond
+   the rod joins the face when the two meet the rod over a shared stretch of it and the
+   strip between them is all rod (no table between: two objects); the rod is then cut out
+   of the template's support, so its outline is no edge of the face (``_across_rod``).
+   Beside a face the rod does not split (the rod over its end), the template's ring under
+   the rod stays, but the face's colour seen there later counts as hidden (the face
+   revealed), not as a misfit — unless a region of the face's colour lies near (a twin the
+   template open on that side could slide onto) (``_rod_ring``).
 2. **Each update**, around the last estimate moved by the last step's motion: template
    matching finds the face again after a fast move; OpenCV's ECC (``cv2.findTransformECC``)
    registers the template from the prediction (also turned 20° either way: a fast turn), the
@@ -166,6 +174,18 @@ _ZOOM_STEP = 0.03  # largest change of a face's zoom per update (a face nearing 
 _ZOOM_SEEN = 0.85  # least share of the face and its ring an affine fit must see to teach the zoom
 _ZOOM_RANGE = (0.6, 1.6)  # zooms taken as real
 _PALETTE_BIN = 8  # RGB levels per palette bin
+# Where the rod stands in front of a face in the first frame, the face goes on unseen under
+# it, so the rod's outline there is no edge of the face: a face the rod splits is joined
+# across it (``_across_rod``), and beside one it does not split the ring under the rod takes
+# the face's colour seen there later for the face (``_rod_ring``). False: neither.
+_FIRST_FRAME_ROD = True
+_JOIN_OVERLAP = 0.3  # least share of the shorter piece's stretch along the rod that the two share
+_JOIN_COVERED = 0.95  # least share of the strip between two pieces across the rod that the rod and they cover
+# The support's value for its ring pixels under the rod in the first frame, beside a face the
+# rod does not split (``_rod_ring``); and the least size, as a share of the face's, of other
+# regions of the face's colour near it that keeps that ring as it is (a twin nearby).
+_ROD_RING = 2
+_TWIN_SHARE = 0.75
 # A face's region is unchanged since the last update when no pixel there (the rod's pixels not
 # of the face's colour left out) changed by more than this many RGB levels: the renderer is
 # deterministic, so a still scene gives identical frames.
@@ -300,7 +320,7 @@ class _Face:
     scale: float  # Lab distance at which the face channel reaches 0
     template: np.ndarray  # float32 [h, w]: the face channel around the face, first frame
     origin: np.ndarray  # (x, y) of the template's top-left pixel in the first frame
-    support: np.ndarray  # uint8 [h, w]: the face and a ring around it
+    support: np.ndarray  # uint8 [h, w]: the face and a ring around it (_ROD_RING where the rod stood)
     mask: np.ndarray  # bool [size, size]: the face in the first frame
     centre: np.ndarray  # (x, y) of the face's centroid in the first frame
     background: bool  # no object outline around the point: held still
@@ -443,7 +463,7 @@ class FlowTracker:
             if shared is not None:  # a second point on a face already followed moves with it
                 shared.anchors.append(i)
                 continue
-            face = self._face(rgb, lab, anchor, i)
+            face = self._face(rgb, lab, anchor, i, rod if _FIRST_FRAME_ROD else None)
             face.seen, face.seen_rod = rgb, rod
             if face.background:
                 warnings.warn(f"pixels[{i}]: {pixels[i].tolist()} lies on the background (no object outline "
@@ -464,8 +484,11 @@ class FlowTracker:
             return np.zeros_like(similar)
         return labels == int(np.argmax(counts))
 
-    def _face(self, rgb: np.ndarray, lab: np.ndarray, anchor: np.ndarray, index: int) -> _Face:
-        """The face under ``anchor`` (the same-coloured region around it) and its template."""
+    def _face(self, rgb: np.ndarray, lab: np.ndarray, anchor: np.ndarray, index: int,
+              rod: np.ndarray | None = None) -> _Face:
+        """The face under ``anchor`` (the same-coloured region around it) and its template;
+        where the first frame's ``rod`` (bool [size, size]) splits the face, joined across
+        it (``_across_rod``) and the rod cut out of the template (``_open_edges``)."""
         size, scale = self.size, self.scale
         radius = self.radius * scale
         ys, xs = np.mgrid[0:size, 0:size]
@@ -490,6 +513,11 @@ class FlowTracker:
         background = bool(face[rim].mean() > 0.25) if face.any() else True
         if face.sum() < 4:
             face = anchor_disk
+        joined = False
+        if rod is not None and not background and not rod[r, c]:
+            across = self._across_rod(face, (distance <= tolerance) & near & ~rim, rod, blend, xs, ys)
+            if across is not None:
+                face, joined = across, True
         round_face = False
         contours, _ = cv2.findContours(face.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         outline = max(contours, key=cv2.contourArea) if contours else None
@@ -505,10 +533,89 @@ class FlowTracker:
         y0, y1 = max(ys_s.min() - 2, 0), min(ys_s.max() + 3, size)
         channel_scale = max(contrast, 2.0 * tolerance)
         template = _face_channel(lab[y0:y1, x0:x1], seed, channel_scale)
+        if joined:
+            self._open_edges(template, support, rod, anchor_disk, (x0, y0, x1, y1), blend)
+        elif rod is not None and not background and not rod[r, c]:
+            self._rod_ring(support, rod, face, anchor_disk, (distance <= tolerance) & near & ~rim, blend)
         return _Face([index], seed.astype(np.float32), channel_scale, template, np.array([x0, y0], np.float64),
                      np.ascontiguousarray(support[y0:y1, x0:x1]), face,
                      np.array([xs[face].mean(), ys[face].mean()], np.float64), background, round_face,
                      _palette(rgb[y0:y1, x0:x1]))
+
+    def _across_rod(self, face: np.ndarray, same: np.ndarray, rod: np.ndarray, blend: int, xs: np.ndarray,
+                    ys: np.ndarray) -> np.ndarray | None:
+        """The face joined with the pieces of it seen beyond the rod, where the rod stands in
+        front of it in the first frame and splits it; None where nothing says so.
+
+        A piece is joined when it has the face's colour (``same``), touches the rod's other
+        side along the same stretch of the rod as the face touches this side (a rigid face
+        under a band: its two parts meet the band over one stretch), and the strip between
+        them across the rod is all rod — a strip of table or of another colour between
+        them is a gap between two objects. The strip under the rod joins the face."""
+        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
+        reach = cv2.dilate(grown.astype(np.uint8), np.ones((2 * blend + 3,) * 2, np.uint8)) > 0
+        face_contact = face & reach
+        least = 2.0 * self.scale  # render px of contact that count as a touch
+        if face_contact.sum() < least:
+            return None
+        around = cv2.dilate(face.astype(np.uint8), np.ones((int(8 * self.scale) | 1,) * 2, np.uint8)) > 0
+        rod_near = np.column_stack([xs[grown & around], ys[grown & around]]).astype(np.float32)
+        if len(rod_near) < 10:
+            return None
+        vx, vy, x0, y0 = cv2.fitLine(rod_near, cv2.DIST_L2, 0, 0.01, 0.01).ravel()
+        along = (xs - x0) * vx + (ys - y0) * vy  # along the rod's axis
+        across = (ys - y0) * vx - (xs - x0) * vy  # across it, 0 on the axis
+        face_side = float(np.median(across[face_contact]))
+        face_lo, face_hi = np.percentile(along[face_contact], [5, 95])
+        count, labels = cv2.connectedComponents((same & ~face & ~grown).astype(np.uint8), connectivity=4)
+        joined = face.copy()
+        for k in range(1, count):
+            piece = labels == k
+            contact = piece & reach
+            if contact.sum() < least:
+                continue
+            piece_side = float(np.median(across[contact]))
+            if piece_side * face_side >= 0:  # on the face's own side of the rod: no split
+                continue
+            piece_lo, piece_hi = np.percentile(along[contact], [5, 95])
+            lo, hi = max(face_lo, piece_lo), min(face_hi, piece_hi)
+            if hi - lo < max(least, _JOIN_OVERLAP * min(face_hi - face_lo, piece_hi - piece_lo)):
+                continue
+            strip = (along >= lo) & (along <= hi) & (across >= min(face_side, piece_side)) \
+                & (across <= max(face_side, piece_side))
+            if not strip.any() or (grown | face | piece)[strip].mean() < _JOIN_COVERED:
+                continue
+            joined |= piece | (strip & grown)
+        return joined if joined.sum() > face.sum() else None
+
+    @staticmethod
+    def _rod_ring(support: np.ndarray, rod: np.ndarray, face: np.ndarray, anchor_disk: np.ndarray,
+                  same: np.ndarray, blend: int) -> None:
+        """Mark (in place, as ``_ROD_RING``) the support's ring pixels that the rod covers in
+        the first frame: the face may go on under the rod there (the rod over its end), so
+        where the face's colour is seen there later it counts as hidden, not as a misfit,
+        while the table seen there still agrees with the ring. Not where another region of
+        the face's colour (``same``) lies near (``_TWIN_SHARE``): a template open on one side
+        slides onto a twin of its colour as the rod hides the face."""
+        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
+        if (same & ~face & ~grown).sum() >= _TWIN_SHARE * face.sum():
+            return
+        support[grown & (support > 0) & ~face & ~anchor_disk] = _ROD_RING
+
+    @staticmethod
+    def _open_edges(template: np.ndarray, support: np.ndarray, rod: np.ndarray, anchor_disk: np.ndarray,
+                    box: tuple[int, int, int, int], blend: int) -> None:
+        """For a face the rod stands in front of in the first frame: cut the rod and the
+        blend along it out of the support (in place) and fill the template there from the
+        face (``cv2.inpaint``): the face goes on unseen under the rod, so the rod's outline
+        is no edge of the face, and ECC's pre-smoothing must not see it either."""
+        x0, y0, x1, y1 = box
+        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
+        cut = grown[y0:y1, x0:x1] & ~anchor_disk[y0:y1, x0:x1] & (support[y0:y1, x0:x1] > 0)
+        if not cut.any():
+            return
+        support[y0:y1, x0:x1][cut] = 0
+        template[:] = cv2.inpaint(template, cut.astype(np.uint8), 3, cv2.INPAINT_TELEA)
 
     # -- tracking ---------------------------------------------------------------------------
     def update(self, frame: np.ndarray) -> np.ndarray:
@@ -707,6 +814,7 @@ class FlowTracker:
         visible = cv2.warpAffine(known.astype(np.uint8), local, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=1) > 0
         support = face.support > 0
+        visible &= ~((face.support == _ROD_RING) & (seen > 0.5))  # see _rod_ring
         agree = np.clip(1.0 - np.abs(seen - face.template) / self.occlusion, 0.0, 1.0)
         score = float(np.where(visible, agree, _HIDDEN_AGREEMENT)[support].mean())
         if not outline:
@@ -819,7 +927,9 @@ class FlowTracker:
         object of the face's colour come close); None when too little is seen or it fails."""
         shape = (channel.shape[1], channel.shape[0])
         expected = cv2.warpAffine(template, local, shape, flags=cv2.INTER_LINEAR)
-        placed = cv2.warpAffine(support, local, shape, flags=cv2.INTER_NEAREST) > 0
+        placed_values = cv2.warpAffine(support, local, shape, flags=cv2.INTER_NEAREST)
+        # The face's colour where the rod stood beside the face at first: the face, unseen then.
+        placed = (placed_values > 0) & ~((placed_values == _ROD_RING) & (channel > 0.5))
         # An occluder hides the face; around the face it is "not the face", as expected.
         placed &= known | (expected < 0.5)
         mask = placed
