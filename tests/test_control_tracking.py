@@ -419,7 +419,7 @@ def test_a_still_scene_with_the_rod_resting_against_a_grey_face_gives_a_still_es
     """The rod pushes a grey box for five steps and stays resting against its end face,
     standing in front of a part of it; ten identical frames follow: the estimate stays put
     within 0.05 px (the issue's target: 0.1). Registering each update from the last estimate,
-    it wandered by 0.26 px over these frames before it settled; only a fit agreeing clearly
+    it wandered by 0.34 px over these frames before it settled; only a fit agreeing clearly
     better than the last estimate may move it on an unchanged frame region."""
     centre0, point = np.array([120.0, 120.0]), np.array([132.0, 124.0])
     frames, truth = [], []

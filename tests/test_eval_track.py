@@ -181,14 +181,17 @@ def test_replay_serves_only_recorded_sizes():
 
 
 def test_a_wrong_estimate_left_as_the_push_stops_is_corrected_on_the_still_frames_after(env):
-    """``track_hide_tune``'s ``track10_hide`` under the servo: the rod hides the point and the
-    estimate is 5.6 px off when the push stops; on the still frames after it, fits a pixel or
-    more away bring it back (0.09 px at the end). The still-scene rule must not hold those
-    (it held it at 3.16 px when every fit had to agree 1e-3 better, however far it moved)."""
+    """``track_hide_tune``'s ``track10_hide`` under the servo, tracked without the first-frame
+    rod rules: the rod hides the point and the estimate is over 5 px off when the push stops;
+    on the still frames after it, fits a pixel or more away bring it back (0.09 px at the end).
+    The still-scene rule must not hold those (it held it at 3.16 px when every fit had to agree
+    1e-3 better, however far it moved). With the first-frame rules the estimate is never far
+    off here, so they are switched off to make the case."""
     from vfmpc.control import FlowTracker
 
     suite = load_tasks("track_hide_tune")
     task = next(t for t in suite.tasks if t.name == "track10_hide")
     recording = track_eval.record_push(env, suite, task, "servo", 0, [256], seed=0)
-    record = track_eval.replay(FlowTracker(64), recording)
+    record = track_eval.replay(FlowTracker(64, first_frame_rod=False), recording)
+    assert max(record["errors"]) > 5.0, record["errors"]  # the case: far off as the push stops
     assert record["final"] < 0.5, record["errors"]

@@ -177,8 +177,8 @@ _PALETTE_BIN = 8  # RGB levels per palette bin
 # Where the rod stands in front of a face in the first frame, the face goes on unseen under
 # it, so the rod's outline there is no edge of the face: a face the rod splits is joined
 # across it (``_across_rod``), and beside one it does not split the ring under the rod takes
-# the face's colour seen there later for the face (``_rod_ring``). False: neither.
-_FIRST_FRAME_ROD = True
+# the face's colour seen there later for the face (``_rod_ring``); ``first_frame_rod=False``:
+# neither.
 _JOIN_OVERLAP = 0.3  # least share of the shorter piece's stretch along the rod that the two share
 _JOIN_COVERED = 0.95  # least share of the strip between two pieces across the rod that the rod and they cover
 # The support's value for its ring pixels under the rod in the first frame, beside a face the
@@ -187,14 +187,15 @@ _JOIN_COVERED = 0.95  # least share of the strip between two pieces across the r
 _ROD_RING = 2
 _TWIN_SHARE = 0.75
 # A face's region is unchanged since the last update when no pixel there (the rod's pixels not
-# of the face's colour left out) changed by more than this many RGB levels: the renderer is
-# deterministic, so a still scene gives identical frames.
+# of the face's colour left out) changed by more than this many RGB levels: a still scene gives
+# identical frames (the renderer is deterministic); the margin is for rounding, while an edge
+# pixel changes by about its contrast times the move (0.1 px of a 20-level edge: 2 levels), and
+# a slower creep adds up against the frame the estimate was made on (``_unchanged``).
 _STATIC_LEVELS = 2
 # On an unchanged region a new fit replaces the last estimate only when it agrees better by this
 # much: two fits a tenth of a pixel apart, scored alike, took turns on identical frames, because
-# each update starts its registrations from the last estimate. (Chosen on synthetic still
-# scenes with the rod resting against a grey face and on the tune suites: 1e-4 let some of them
-# jitter by 0.17 px.)
+# each update starts its registrations from the last estimate (chosen in docs/EVALUATION.md,
+# "The rod resting against a face").
 _STATIC_GAIN = 1e-3
 # Only for fits moving the points less than this many task px: the fits that took turns lay a
 # fraction of a pixel apart, while a wrong estimate left as a scene stops is corrected over the
@@ -362,6 +363,9 @@ class FlowTracker:
     static_gain: where a face's frame region has not changed since the last update, the last
         estimate stands unless a new fit agrees better by this much (a still scene gives a still
         estimate); ``None``: no such rule (for comparisons).
+    first_frame_rod: read the rod in the first frame as standing in front of the faces it
+        touches (a face it splits is joined across it; the ring under it is not taken as a
+        misfit when the face is seen there later); ``False``: no such reading (for comparisons).
     """
 
     def __init__(
@@ -379,6 +383,7 @@ class FlowTracker:
         learn_shape: bool = True,
         rod_rgb: Sequence[float] | None = ROD_RGB,
         static_gain: float | None = _STATIC_GAIN,
+        first_frame_rod: bool = True,
     ):
         if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 8:
             raise ValueError(f"image_size: expected an int >= 8, got {image_size!r}")
@@ -406,6 +411,7 @@ class FlowTracker:
         self.refine = bool(refine)
         self.learn_shape = bool(learn_shape)
         self.static_gain = None if static_gain is None else float(static_gain)
+        self.first_frame_rod = bool(first_frame_rod)
         if rod_rgb is not None:
             rod = np.asarray(rod_rgb, np.float64) if not isinstance(rod_rgb, str) else np.zeros(0)
             if rod.shape != (3,) or not np.all((rod >= 0) & (rod <= 1)):
@@ -463,7 +469,7 @@ class FlowTracker:
             if shared is not None:  # a second point on a face already followed moves with it
                 shared.anchors.append(i)
                 continue
-            face = self._face(rgb, lab, anchor, i, rod if _FIRST_FRAME_ROD else None)
+            face = self._face(rgb, lab, anchor, i, rod if self.first_frame_rod else None)
             face.seen, face.seen_rod = rgb, rod
             if face.background:
                 warnings.warn(f"pixels[{i}]: {pixels[i].tolist()} lies on the background (no object outline "
@@ -650,8 +656,6 @@ class FlowTracker:
         drawing back), and where it covers no face it says nothing of where the face is.
         Compared with that frame, not the last one, a face creeping by less than the levels
         an update (a low-contrast face pushed slowly) still shows its move."""
-        if face.seen is None:
-            return False
         before = face.seen[lo[1]:hi[1], lo[0]:hi[0]]
         changed = np.abs(crop.astype(np.int16) - before.astype(np.int16)).max(axis=2) > _STATIC_LEVELS
         if rod is not None and face.seen_rod is not None:
@@ -706,7 +710,8 @@ class FlowTracker:
         # a cost for landing far from both the prediction and the previous estimate (a
         # same-coloured object nearby can agree as well). Holding still competes at a
         # discount; when nothing converges (the face hidden under the rod) the track holds.
-        best, best_score = None, self._agreement(face, channel, known, face.warp, lo) - _HOLD_DISCOUNT
+        held = self._agreement(face, channel, known, face.warp, lo)
+        best, best_score = None, held - _HOLD_DISCOUNT
         anchors = self._anchors[face.anchors]
         for s in starts:
             refined = self._register(face, channel, known, s, lo, motion, rectify=True)
@@ -738,8 +743,7 @@ class FlowTracker:
             best = self._refine(face, channel, known, best, best_score, lo)
         if best is not None and unchanged \
                 and np.abs(_apply(best, anchors) - _apply(face.warp, anchors)).max() < _STATIC_MOVE * self.scale \
-                and self._agreement(face, channel, known, best, lo) \
-                < self._agreement(face, channel, known, face.warp, lo) + self.static_gain:
+                and self._agreement(face, channel, known, best, lo) < held + self.static_gain:
             # Nothing changed around the face: the last estimate stands unless a fit agrees
             # clearly better (one left unrefined as the face stopped may still be refined) or
             # moves it a long way (a wrong estimate corrected once the scene is still).
