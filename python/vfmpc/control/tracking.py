@@ -739,6 +739,7 @@ class FlowTracker:
             score = agreement - self.jump_cost * jump**2
             if score > best_score:
                 best, best_score = refined, score
+        learnt = face.zoom, face.shape, len(face.shapes)
         if best is not None and self.refine and not face.round:
             best = self._refine(face, channel, known, best, best_score, lo)
         if best is not None and unchanged \
@@ -746,8 +747,11 @@ class FlowTracker:
                 and self._agreement(face, channel, known, best, lo) < held + self.static_gain:
             # Nothing changed around the face: the last estimate stands unless a fit agrees
             # clearly better (one left unrefined as the face stopped may still be refined) or
-            # moves it a long way (a wrong estimate corrected once the scene is still).
+            # moves it a long way (a wrong estimate corrected once the scene is still); what the
+            # refinement learnt from the fit goes with it.
             best = None
+            face.zoom, face.shape = learnt[0], learnt[1]
+            del face.shapes[learnt[2]:]
         if best is None:
             face.step = _IDENTITY.copy()
         else:
