@@ -42,9 +42,11 @@ accuracy at the task's 64×64 comes from the finer image) and the points' first-
    still competes at a discount, and the track holds while nothing converges (the point
    hidden) and registers again once the face is seen. Where no pixel of the face's region
    changed since the last update (a still scene: the renderer is deterministic), the new
-   winner replaces the last estimate only if it agrees better by ``static_gain``: every
-   registration starts from the last estimate, and two fits a tenth of a pixel apart, scored
-   alike, took turns on identical frames (the rod resting against a grey face).
+   winner replaces the last estimate only if it agrees better by ``static_gain`` or moves
+   the points by a pixel or more (``_STATIC_MOVE``): every registration starts from the last
+   estimate, and two fits a tenth of a pixel apart, scored alike, took turns on identical
+   frames (the rod resting against a grey face), while a wrong estimate left as a push stops
+   is corrected over the still frames after it by larger moves.
 3. **Round faces** (a cylinder's top) only translate: a uniformly coloured cylinder's turning
    cannot be seen, so a point off its centre is lost by as much as the cylinder turns.
 4. **Foreshortening.** The camera looks obliquely at the table, so a turn of an object is no
