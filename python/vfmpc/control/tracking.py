@@ -522,8 +522,11 @@ class FlowTracker:
         if face.sum() < 4:
             face = anchor_disk
         joined = False
-        if rod is not None and not background and not rod[r, c]:
-            across = self._across_rod(face, (distance <= tolerance) & near & ~rim, rod, blend, xs, ys)
+        rod_in_front = rod is not None and not background and not rod[r, c]
+        if rod_in_front:
+            # The rod with its edge blend: the pixels it covers or tints in the first frame.
+            grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
+            across = self._across_rod(face, (distance <= tolerance) & near & ~rim, grown, blend, xs, ys)
             if across is not None:
                 face, joined = across, True
         round_face = False
@@ -542,15 +545,15 @@ class FlowTracker:
         channel_scale = max(contrast, 2.0 * tolerance)
         template = _face_channel(lab[y0:y1, x0:x1], seed, channel_scale)
         if joined:
-            self._open_edges(template, support, rod, anchor_disk, (x0, y0, x1, y1), blend)
-        elif rod is not None and not background and not rod[r, c]:
-            self._rod_ring(support, rod, face, anchor_disk, (distance <= tolerance) & near & ~rim, blend)
+            self._open_edges(template, support, grown, anchor_disk, (x0, y0, x1, y1))
+        elif rod_in_front:
+            self._rod_ring(support, grown, face, anchor_disk, (distance <= tolerance) & near & ~rim)
         return _Face([index], seed.astype(np.float32), channel_scale, template, np.array([x0, y0], np.float64),
                      np.ascontiguousarray(support[y0:y1, x0:x1]), face,
                      np.array([xs[face].mean(), ys[face].mean()], np.float64), background, round_face,
                      _palette(rgb[y0:y1, x0:x1]))
 
-    def _across_rod(self, face: np.ndarray, same: np.ndarray, rod: np.ndarray, blend: int, xs: np.ndarray,
+    def _across_rod(self, face: np.ndarray, same: np.ndarray, grown: np.ndarray, blend: int, xs: np.ndarray,
                     ys: np.ndarray) -> np.ndarray | None:
         """The face joined with the pieces of it seen beyond the rod, where the rod stands in
         front of it in the first frame and splits it; None where nothing says so.
@@ -560,7 +563,6 @@ class FlowTracker:
         under a band: its two parts meet the band over one stretch), and the strip between
         them across the rod is all rod — a strip of table or of another colour between
         them is a gap between two objects. The strip under the rod joins the face."""
-        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
         reach = cv2.dilate(grown.astype(np.uint8), np.ones((2 * blend + 3,) * 2, np.uint8)) > 0
         face_contact = face & reach
         least = 2.0 * self.scale  # render px of contact that count as a touch
@@ -597,28 +599,26 @@ class FlowTracker:
         return joined if joined.sum() > face.sum() else None
 
     @staticmethod
-    def _rod_ring(support: np.ndarray, rod: np.ndarray, face: np.ndarray, anchor_disk: np.ndarray,
-                  same: np.ndarray, blend: int) -> None:
+    def _rod_ring(support: np.ndarray, grown: np.ndarray, face: np.ndarray, anchor_disk: np.ndarray,
+                  same: np.ndarray) -> None:
         """Mark (in place, as ``_ROD_RING``) the support's ring pixels that the rod covers in
         the first frame: the face may go on under the rod there (the rod over its end), so
         where the face's colour is seen there later it counts as hidden, not as a misfit,
         while the table seen there still agrees with the ring. Not where another region of
         the face's colour (``same``) lies near (``_TWIN_SHARE``): a template open on one side
         slides onto a twin of its colour as the rod hides the face."""
-        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
         if (same & ~face & ~grown).sum() >= _TWIN_SHARE * face.sum():
             return
         support[grown & (support > 0) & ~face & ~anchor_disk] = _ROD_RING
 
     @staticmethod
-    def _open_edges(template: np.ndarray, support: np.ndarray, rod: np.ndarray, anchor_disk: np.ndarray,
-                    box: tuple[int, int, int, int], blend: int) -> None:
+    def _open_edges(template: np.ndarray, support: np.ndarray, grown: np.ndarray, anchor_disk: np.ndarray,
+                    box: tuple[int, int, int, int]) -> None:
         """For a face the rod stands in front of in the first frame: cut the rod and the
         blend along it out of the support (in place) and fill the template there from the
         face (``cv2.inpaint``): the face goes on unseen under the rod, so the rod's outline
         is no edge of the face, and ECC's pre-smoothing must not see it either."""
         x0, y0, x1, y1 = box
-        grown = cv2.dilate(rod.astype(np.uint8), np.ones((2 * blend + 1,) * 2, np.uint8)) > 0
         cut = grown[y0:y1, x0:x1] & ~anchor_disk[y0:y1, x0:x1] & (support[y0:y1, x0:x1] > 0)
         if not cut.any():
             return
